@@ -229,7 +229,7 @@ class HarmonicDriveParams:
 class FrictionParams:
     """Joint friction, the paper's "unmodeled dynamics" F(q, q̇) (eq. 17).
 
-    Coulomb friction is smoothed as ``coulomb * tanh(v / coulomb_velocity_scale)``.
+    Coulomb friction is smoothed as ``coulomb * tanh(v / scale)``.
 
     Attributes
     ----------
@@ -242,7 +242,10 @@ class FrictionParams:
     motor_coulomb : float
         Coulomb friction on the rotor (N·m, motor side).
     coulomb_velocity_scale : float
-        Velocity (rad/s) over which Coulomb friction rises to its full value.
+        Link-side velocity (rad/s) over which Coulomb friction rises to its full value; the
+        rotor's Coulomb friction uses N times it (the rotor turns N times faster, and a scale of
+        0.01 rad/s on the rotor made its friction law too stiff for a 0.5 ms step: 3e-4 N·m
+        of harmonic-drive torque error per control period, measured).
     """
 
     link_viscous: float = 0.0
@@ -396,6 +399,11 @@ class ConstraintParams:
     joint: str = ""
     offset: float = 0.0
     coefficient: float = 1.0
+
+    @property
+    def active(self) -> bool:
+        """True unless the type is ``none`` (free space)."""
+        return self.type != "none"
 
 
 # --------------------------------------------------------------------------------------------
@@ -583,11 +591,13 @@ class TransmissionLoopParams:
     torque_gain : float
         Proportional gain on the joint-torque error (dimensionless).
     damping : float
-        Damping of the deflection rate (N·m·s/rad, link side).
+        Damping of the deflection rate (N·m·s/rad, link side). The transmission mode (link-side
+        stiffness ~8,000 N·m/rad against the reflected rotor inertia) has no damping of its own;
+        with 0 the loop oscillated and diverged within 0.1 s at 1 kHz (measured).
     """
 
     torque_gain: float = 3.0
-    damping: float = 0.0
+    damping: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -597,14 +607,17 @@ class EstimatorParams:
     Attributes
     ----------
     wave_generator_torque : {"command", "consistent"}
-        ``command``: τ_g ≈ the motor command (as in the paper); ``consistent``: τ_g = τ_f / N
-        solved together with τ_f.
+        ``command``: τ_g ≈ the motor command (as in the paper); ``consistent`` (default):
+        τ_g = τ_f / N solved together with τ_f. With the paper's choice the wave generator's
+        compliance (1/(N K_go) = 2.5 mrad per N·m at the motor) turns the rotor's inertial and
+        friction torque into ~20 N·m of link-torque error per N·m of motor torque; measured
+        in config a: 0.22 N max force error instead of 0.019 N (docs/paper_mapping.md).
     saturation_fraction : float
         The estimate saturates (and flags it) where the tan argument of eq. 14 reaches this
         fraction of π/2.
     """
 
-    wave_generator_torque: Literal["command", "consistent"] = "command"
+    wave_generator_torque: Literal["command", "consistent"] = "consistent"
     saturation_fraction: float = 0.98
 
 
@@ -1013,12 +1026,12 @@ def _parse_controller(n: _Node) -> ControllerParams:
     f.finish()
     t = n.node("transmission", {})
     transmission = TransmissionLoopParams(torque_gain=t.number("torque_gain", 3.0, ge=0),
-                                          damping=t.number("damping", 0.0, ge=0))
+                                          damping=t.number("damping", 100.0, ge=0))
     t.finish()
     e = n.node("estimator", {})
     estimator = EstimatorParams(
         wave_generator_torque=e.string(  # type: ignore[arg-type]
-            "wave_generator_torque", "command", choices=("command", "consistent")),
+            "wave_generator_torque", "consistent", choices=("command", "consistent")),
         saturation_fraction=e.number("saturation_fraction", 0.98, gt=0, lt=1))
     e.finish()
     gains_file = n.optional_string("gains_file")

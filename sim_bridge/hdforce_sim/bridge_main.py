@@ -1,0 +1,106 @@
+"""Console script ``hdforce-sim-bridge``: run :class:`~hdforce_sim.bridge_node.SimBridgeNode`.
+
+Usage::
+
+    hdforce-sim-bridge --config config/config_a.yaml [--mode lockstep|realtime]
+                       [--duration SIM_S] [--command-timeout WALL_S] [--no-ground-truth]
+                       [--ros-args -p name:=value ...]
+
+Exit status: 0 when ``duration`` is reached or on SIGINT/SIGTERM (node destroyed, context shut
+down); 2 on a bad configuration or parameter, printed as one line on stderr (no traceback);
+1 when the physics diverged (one line).
+The discovery range defaults to LOCALHOST (:func:`hdforce.nodes.common.ensure_local_discovery`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from collections.abc import Sequence
+from types import FrameType
+from typing import Any
+
+from hdforce.errors import HdforceError
+from hdforce.nodes.common import ensure_local_discovery
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hdforce-sim-bridge",
+                                description="MuJoCo simulation bridge of hdforce (ROS 2).")
+    p.add_argument("--config", help="configuration file (else the 'config' parameter)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"))
+    p.add_argument("--duration", type=float, help="simulation seconds; 0 = forever")
+    p.add_argument("--command-timeout", type=float, help="wall seconds before the safe state")
+    p.add_argument("--startup-timeout", type=float,
+                   help="wall seconds to wait for the first commands")
+    p.add_argument("--no-ground-truth", action="store_true", help="do not publish /sim/*")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (see the module docstring)."""
+    ensure_local_discovery()
+    import rclpy
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.utilities import remove_ros_args
+
+    full = list(sys.argv if argv is None else ["hdforce-sim-bridge", *argv])
+    args = _parser().parse_args(remove_ros_args(full)[1:])
+    stop = {"requested": False}
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop["requested"] = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
+    node: Any = None
+    status = 0
+    try:
+        from hdforce.config import load_config
+        from hdforce_sim.bridge_node import SimBridgeNode
+
+        config = load_config(args.config) if args.config else None
+        params: dict[str, Any] = {}
+        if args.mode:
+            params["mode"] = args.mode
+        if args.duration is not None:
+            params["duration"] = args.duration
+        if args.command_timeout is not None:
+            params["command_timeout"] = args.command_timeout
+        if args.startup_timeout is not None:
+            params["startup_timeout"] = args.startup_timeout
+        if args.no_ground_truth:
+            params["publish_ground_truth"] = False
+        node = SimBridgeNode(config, **params)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop["requested"] and not node.finished and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        if stop["requested"] and not node.finished:
+            node.get_logger().info("signal received: stopping")
+            node.finish()
+        if node.failure is not None:
+            print(f"hdforce-sim-bridge: {node.failure}", file=sys.stderr)
+            status = 1
+    except HdforceError as exc:
+        print(f"hdforce-sim-bridge: {exc}", file=sys.stderr)
+        status = 2
+    except ParameterException as exc:  # e.g. a parameter of the wrong type from --ros-args
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"hdforce-sim-bridge: parameter: {type(exc).__name__}: {text}", file=sys.stderr)
+        status = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,617 @@
+"""The simulation bridge: one :class:`~hdforce_sim.physics.Physics` behind the topic contract.
+
+The node is thin: message <-> numpy conversion and scheduling only; all physics is in
+``Physics``. It can run in-process (the constructor takes the Config, the mode and an rclpy
+context) or as the console script ``hdforce-sim-bridge`` (:mod:`hdforce_sim.bridge_main`).
+
+Topics (DESIGN §2; names from :mod:`hdforce.nodes.common`)
+----------------------------------------------------------
+Per joint module ``<joint>``:
+
+``/<joint>/motor_encoder`` (sensor_msgs/JointState, published)
+    name = [joint], position = [motor angle] (rad, before the gear), velocity = [rad/s]; no effort.
+``/<joint>/link_encoder`` (sensor_msgs/JointState, published)
+    name = [joint], position = [link angle] (rad), velocity = [rad/s]; no effort. The pair of
+    one sample carries the same ``header.stamp`` = simulation time of the sample.
+``/<joint>/effort_command`` (sensor_msgs/JointState, subscribed)
+    name = [joint], effort = [motor torque] (N·m, motor side), stamp = the stamp of the sample it
+    answers.
+
+Simulation-wide (published; for the recorder and the report, never for controllers):
+
+``/clock`` (rosgraph_msgs/Clock)
+    Simulation time of every published sample.
+``/sim/joint_truth`` (sensor_msgs/JointState)
+    name = joints, position = true module angles (rad), velocity (rad/s), effort = true
+    transmitted joint torques (N·m, link side).
+``/sim/drive_truth`` (sensor_msgs/JointState)
+    position = true harmonic-drive deflection (rad, link side), effort = the applied
+    (saturated) motor torques (N·m, motor side).
+``/sim/constraint_torque`` (sensor_msgs/JointState)
+    effort = τ_c = J_Φᵀ f in module coordinates (N·m).
+``/sim/constraint_force`` (geometry_msgs/Vector3Stamped)
+    x = the scalar constraint force f (N); y = z = 0. 0 in free space.
+``/sim/contact_force`` (geometry_msgs/WrenchStamped)
+    force.x, force.y = Cartesian force of the environment on the end effector (N).
+``/sim/end_effector`` (geometry_msgs/PointStamped)
+    end-effector position (m).
+``/sim/status`` (diagnostic_msgs/DiagnosticArray)
+    One status ``hdforce_sim_bridge`` whose values are the counters (every 0.5 s wall and at the
+    end); level WARN once a command was rejected or a module is in the safe state.
+
+All ground-truth messages of a sample carry the sample's stamp; they are published only when
+the parameter ``publish_ground_truth`` is true (the status always is).
+
+Modes
+-----
+``lockstep`` (deterministic)
+    Publish sample k (+ ``/clock`` + ground truth), wait - spinning, never blocking a callback -
+    until every module's command stamped k has arrived, apply them, step the physics one control
+    period to k+1, publish sample k+1. A subscriber may not be matched yet at the start, so the
+    current sample is republished every 50 ms while waiting; modules must answer a repeated stamp
+    with the same command (the second answer is counted as a duplicate and ignored).
+``realtime``
+    A wall-clock timer steps the physics at the control period (catching up at most 10 periods
+    per tick; further lag is dropped and counted as ``overruns``) and applies the latest command
+    held from each module. ``late`` counts commands whose stamp is older than the latest sample;
+    ``missing`` counts, at every step, the modules with no command for the sample being left.
+
+Safe state
+----------
+A module whose command does not come within ``command_timeout`` wall seconds
+(``startup_timeout`` for the first sample in lockstep, and until the first command in real
+time) goes to the safe state: its brake engages (``Physics.set_brake(i, True)``: the rotor is held
+at its angle, the link stays on the harmonic drive's spring), its motor torque is set to 0, and
+the bridge goes on without it - never a hang. This is logged and counted (``timeouts``, and the
+joint is listed in ``safe_state``). The module stays braked for the rest of the run: a command
+that comes later releases nothing and is counted as ``ignored_braked``.
+
+Bad input
+---------
+A command is rejected (logged at most once per 2 s per joint and reason, counted per reason in
+``rejected_<reason>``) when its ``name`` is not ``[<joint>]`` of its topic (``wrong_joint``),
+its ``effort`` does not hold exactly one value (``bad_length``), the value is NaN or infinite
+(``non_finite``), or its stamp is stale (lockstep: not the awaited sample's, nor a repeat of an
+answer already received; real time: older than the command held, hence never older than
+the one applied last) or in real time newer than the latest sample (``future``). Accepted
+efforts saturate at the module's configured ``motor_torque_limit`` (counted in ``saturated``).
+The run goes on.
+
+Parameters
+----------
+``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
+(wall s; default from ``simulation.command_timeout``), ``startup_timeout`` (wall s),
+``publish_ground_truth`` (bool), ``config`` (path; used when no Config is given to the
+constructor), ``physics_dt`` and ``control_period`` (s; 0 = from the configuration's
+``simulation`` section).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from hdforce.config import Config, load_config
+from hdforce.errors import ConfigError, SimulationError
+from hdforce.nodes import common
+from hdforce_sim.physics import Physics
+
+MODES = ("lockstep", "realtime")
+#: Wall seconds between republications of an unanswered sample (lockstep).
+REPUBLISH_PERIOD = 0.05
+#: Wall seconds between two log lines of one (joint, reason).
+LOG_THROTTLE = 2.0
+#: Real time: most control periods stepped in one timer tick.
+MAX_CATCH_UP = 10
+#: Lockstep with every module braked: most steps per watchdog tick (keeps signals responsive).
+MAX_FREE_STEPS = 200
+
+REJECT_REASONS = ("wrong_joint", "bad_length", "non_finite", "stale", "future")
+
+
+def _param_error(name: str, problem: str) -> ConfigError:
+    return ConfigError("parameter", name, problem)
+
+
+class SimBridgeNode(Node):
+    """The MuJoCo simulation bridge node.
+
+    Parameters
+    ----------
+    config : Config or None
+        The configuration; None loads the file named by the ``config`` parameter.
+    mode : {"lockstep", "realtime"}, optional
+        Overrides the ``mode`` parameter.
+    context : rclpy Context, optional
+        The context to create the node in (default: the global one).
+    node_name : str
+    constrained : bool
+        Passed to ``Physics`` (False: free space, for a free-space baseline).
+    seed : int, optional
+        Encoder-noise seed passed to ``Physics`` (None: the configuration's).
+    parameter_overrides : sequence of Parameter, optional
+        Initial values of the node's parameters (win over ``--ros-args``).
+    **params
+        Shorthand overrides: ``duration=2.0`` is ``Parameter("duration", value=2.0)``.
+
+    Raises
+    ------
+    ConfigError
+        A bad configuration file or parameter (one-line message).
+
+    Attributes
+    ----------
+    physics : Physics
+    names : tuple of str
+    counters : dict of str to int
+    safe_state : list of str
+        Joints in the safe state, in the order they went there.
+    finished : bool
+        True once ``duration`` is reached (the bridge no longer steps).
+    failure : str or None
+        The one-line reason when the physics diverged (the bridge then stops, finished).
+    """
+
+    def __init__(self, config: Config | None = None, *, mode: str | None = None,
+                 context: Context | None = None, node_name: str = "sim_bridge",
+                 constrained: bool = True, seed: int | None = None,
+                 parameter_overrides: Sequence[Parameter] | None = None,
+                 **params: Any) -> None:
+        overrides = list(parameter_overrides or [])
+        if mode is not None:
+            params["mode"] = mode
+        overrides += [Parameter(k, value=v) for k, v in params.items()]
+        super().__init__(node_name, context=context, parameter_overrides=overrides)
+        try:
+            self._setup(config, constrained, seed)
+        except Exception:
+            self.destroy_node()
+            raise
+
+    # -----------------------------------------------------------------------------------------
+    # Setup
+
+    def _declare(self, name: str, default: Any, description: str,
+                 ptype: int, fmin: float | None = None) -> Any:
+        desc = ParameterDescriptor(name=name, type=ptype, description=description)
+        if ptype == ParameterType.PARAMETER_DOUBLE:
+            # Accept `-p duration:=2` (an integer) as well; the range is checked below so that a
+            # bad value gives a one-line ConfigError.
+            desc.type = ParameterType.PARAMETER_NOT_SET
+            desc.dynamic_typing = True
+            if fmin is not None:
+                desc.additional_constraints = f">= {fmin:g}"
+        value = self.declare_parameter(name, default, desc).value
+        if ptype == ParameterType.PARAMETER_DOUBLE:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise _param_error(name, f"must be a number, got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                raise _param_error(name, f"must be finite, got {value}")
+            if fmin is not None and value < fmin:
+                raise _param_error(name, f"must be >= {fmin:g}, got {value:g}")
+        elif ptype == ParameterType.PARAMETER_BOOL and not isinstance(value, bool):
+            raise _param_error(name, f"must be true or false, got {value!r}")
+        elif ptype == ParameterType.PARAMETER_STRING and not isinstance(value, str):
+            raise _param_error(name, f"must be a string, got {value!r}")
+        return value
+
+    def _setup(self, config: Config | None, constrained: bool, seed: int | None) -> None:
+        D, S, B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_STRING,
+                   ParameterType.PARAMETER_BOOL)
+        path = self._declare("config", config.path if config is not None else "",
+                             "configuration file (used when none is given in-process)", S)
+        mode = self._declare("mode", "lockstep", "lockstep (deterministic) or realtime", S)
+        if mode not in MODES:
+            raise _param_error("mode", f"must be one of {', '.join(MODES)}; got {mode!r}")
+        self.mode: str = mode
+        if config is None:
+            if not path:
+                raise _param_error("config", "is required (pass --config PATH or "
+                                             "-p config:=PATH)")
+            config = load_config(path)
+        self.duration: float = self._declare(
+            "duration", 0.0, "simulation seconds to run; 0 = forever", D, 0.0)
+        self.command_timeout: float = self._declare(
+            "command_timeout", config.simulation.command_timeout,
+            "wall seconds to wait for a module's command before its safe state", D, 1e-6)
+        self.startup_timeout: float = self._declare(
+            "startup_timeout", max(5.0, config.simulation.command_timeout),
+            "wall seconds to wait for the first command of every module", D, 1e-6)
+        self.publish_ground_truth: bool = self._declare(
+            "publish_ground_truth", True, "publish /sim/* ground truth", B)
+        dt = self._declare("physics_dt", 0.0, "integrator step (s); 0 = from the config", D, 0.0)
+        period = self._declare("control_period", 0.0,
+                               "control period (s); 0 = from the config", D, 0.0)
+        sim_over: dict[str, float] = {}
+        if dt > 0:
+            sim_over["physics_dt"] = dt
+        if period > 0:
+            sim_over["control_period"] = period
+        if sim_over:
+            config = config.with_overrides({"simulation": sim_over})
+        self.config: Config = config
+        self.physics = Physics(config, constrained=constrained, seed=seed)
+        self.names: tuple[str, ...] = tuple(self.physics.names)
+        n = self.n = len(self.names)
+        self.period_ns: int = common.seconds_to_ns(self.physics.control_period)
+        self.duration_ns: int = common.seconds_to_ns(self.duration)
+        self.limits = [config.plant.module(j).motor_torque_limit for j in self.names]
+
+        # Scheduling state
+        self.k = 0                              # index of the latest published sample
+        self.finished = False
+        self.failure: str | None = None          # set when the physics diverged
+        self.started = False
+        self.cmd = [0.0] * n                    # lockstep: command of the awaited sample
+        self.got = [False] * n                  # lockstep: command of sample k received
+        self.held_ns = [-1] * n                 # realtime: stamp of the held command
+        self.applied_ns = [-1] * n              # realtime: stamp of the command last applied
+        self.braked = [False] * n
+        self.safe_state: list[str] = []
+        self.last_command_wall = [0.0] * n
+        self.wait_start = 0.0
+        self.last_publish = 0.0
+        self.t0 = 0.0
+        self.rt_base_k = 0
+        self._log_times: dict[tuple[str, str], float] = {}
+        self.counters: dict[str, int] = {k: 0 for k in (
+            "steps", "samples_published", "republished", "commands_accepted", "duplicates",
+            *(f"rejected_{r}" for r in REJECT_REASONS), "saturated", "late", "missing",
+            "timeouts", "ignored_braked", "overruns")}
+        self.on_finished: list[Callable[[SimBridgeNode], None]] = []
+
+        # Publishers and subscriptions (no QoS event handlers: see common.QUIET_PUBLISHER)
+        qos, tq = common.CONTROL_QOS, common.TRUTH_QOS
+        self.pub_motor = [self._pub(JointState, common.motor_encoder_topic(j), qos)
+                          for j in self.names]
+        self.pub_link = [self._pub(JointState, common.link_encoder_topic(j), qos)
+                         for j in self.names]
+        self.pub_clock = self._pub(Clock, common.CLOCK_TOPIC, tq)
+        self.pub_joint_truth = self._pub(JointState, common.JOINT_TRUTH_TOPIC, tq)
+        self.pub_drive_truth = self._pub(JointState, common.DRIVE_TRUTH_TOPIC, tq)
+        self.pub_tau_c = self._pub(JointState, common.CONSTRAINT_TORQUE_TOPIC, tq)
+        self.pub_f = self._pub(Vector3Stamped, common.CONSTRAINT_FORCE_TOPIC, tq)
+        self.pub_contact = self._pub(WrenchStamped, common.CONTACT_FORCE_TOPIC, tq)
+        self.pub_ee = self._pub(PointStamped, common.END_EFFECTOR_TOPIC, tq)
+        self.pub_status = self._pub(DiagnosticArray, common.STATUS_TOPIC, tq)
+        self.subs = [
+            self.create_subscription(JointState, common.effort_command_topic(j),
+                                     self._command_callback(i), qos,
+                                     event_callbacks=common.QUIET_SUBSCRIPTION)
+            for i, j in enumerate(self.names)]
+
+        # Preallocated messages (the stamp and values are rewritten each sample)
+        self._clock_msg = Clock()
+        if self.mode == "lockstep":
+            self.timer = self.create_timer(0.01, self._lockstep_tick)
+        else:
+            self.timer = self.create_timer(self.physics.control_period, self._realtime_tick)
+        self.status_timer = self.create_timer(0.5, self.publish_status)
+        self.get_logger().info(
+            f"{self.mode} bridge for {', '.join(self.names)}: control period "
+            f"{self.physics.control_period * 1e3:g} ms, physics dt "
+            f"{self.physics.physics_dt * 1e3:g} ms, duration "
+            f"{'forever' if self.duration == 0 else f'{self.duration:g} s'}")
+
+    # -----------------------------------------------------------------------------------------
+    # Publishing
+
+    def _pub(self, msg_type: Any, topic: str, qos: Any) -> Any:
+        return self.create_publisher(msg_type, topic, qos,
+                                     event_callbacks=common.QUIET_PUBLISHER)
+
+    @property
+    def stamp_ns(self) -> int:
+        """Stamp (integer ns) of the latest published sample."""
+        return self.k * self.period_ns
+
+    def _publish_sample(self, republish: bool = False) -> None:
+        ns = self.stamp_ns
+        s = self.physics.sample()
+        ma, mv = s.motor_angle.tolist(), s.motor_velocity.tolist()
+        la, lv = s.link_angle.tolist(), s.link_velocity.tolist()
+        for i, j in enumerate(self.names):
+            self.pub_motor[i].publish(common.encoder_message(ns, j, ma[i], mv[i]))
+            self.pub_link[i].publish(common.encoder_message(ns, j, la[i], lv[i]))
+        common.set_stamp(self._clock_msg.clock, ns)
+        self.pub_clock.publish(self._clock_msg)
+        if self.publish_ground_truth and not republish:
+            self._publish_truth(ns)
+        now = time.monotonic()
+        self.last_publish = now
+        if republish:
+            self.counters["republished"] += 1
+        else:
+            self.counters["samples_published"] += 1
+            self.wait_start = now
+
+    def _publish_truth(self, ns: int) -> None:
+        g = self.physics.ground_truth()
+        names = self.names
+        self.pub_joint_truth.publish(common.joint_state(
+            ns, names, g.link_angle.tolist(), g.link_velocity.tolist(), g.joint_torque.tolist()))
+        self.pub_drive_truth.publish(common.joint_state(
+            ns, names, position=g.deflection.tolist(), effort=g.motor_torque.tolist()))
+        self.pub_tau_c.publish(common.joint_state(ns, names,
+                                                  effort=g.constraint_torque.tolist()))
+        f = Vector3Stamped()
+        common.set_stamp(f.header.stamp, ns)
+        f.vector.x = float(g.constraint_force)
+        self.pub_f.publish(f)
+        w = WrenchStamped()
+        common.set_stamp(w.header.stamp, ns)
+        w.wrench.force.x = float(g.normal_force[0])
+        w.wrench.force.y = float(g.normal_force[1])
+        self.pub_contact.publish(w)
+        p = PointStamped()
+        common.set_stamp(p.header.stamp, ns)
+        p.point.x = float(g.end_effector[0])
+        p.point.y = float(g.end_effector[1])
+        self.pub_ee.publish(p)
+
+    def status_message(self) -> DiagnosticArray:
+        """The counters as a diagnostic_msgs/DiagnosticArray (stamp = latest sample)."""
+        arr = DiagnosticArray()
+        common.set_stamp(arr.header.stamp, self.stamp_ns)
+        st = DiagnosticStatus()
+        st.name = "hdforce_sim_bridge"
+        st.hardware_id = self.config.name
+        rejected = sum(self.counters[f"rejected_{r}"] for r in REJECT_REASONS)
+        st.level = DiagnosticStatus.WARN if (rejected or self.safe_state) else DiagnosticStatus.OK
+        state = "finished" if self.finished else ("running" if self.started else "starting")
+        st.message = (f"{self.mode} {state} t={common.ns_to_seconds(self.stamp_ns):.3f} s"
+                      + (f", safe state: {', '.join(self.safe_state)}" if self.safe_state else ""))
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
+        st.values.append(KeyValue(key="safe_state", value=",".join(self.safe_state)))
+        st.values.append(KeyValue(key="sim_time", value=repr(
+            common.ns_to_seconds(self.stamp_ns))))
+        arr.status = [st]
+        return arr
+
+    def publish_status(self) -> None:
+        """Publish ``/sim/status`` now."""
+        self.pub_status.publish(self.status_message())
+
+    # -----------------------------------------------------------------------------------------
+    # Commands
+
+    def _log_reject(self, joint: str, reason: str, detail: str) -> None:
+        now = time.monotonic()
+        key = (joint, reason)
+        if now - self._log_times.get(key, -math.inf) >= LOG_THROTTLE:
+            self._log_times[key] = now
+            self.get_logger().warning(
+                f"{common.effort_command_topic(joint)}: rejected command ({reason}): {detail} "
+                f"[{self.counters[f'rejected_{reason}']} so far]")
+
+    def _reject(self, i: int, reason: str, detail: str) -> None:
+        self.counters[f"rejected_{reason}"] += 1
+        self._log_reject(self.names[i], reason, detail)
+
+    def _command_callback(self, i: int) -> Callable[[JointState], None]:
+        def callback(msg: JointState) -> None:
+            self._on_command(i, msg)
+        return callback
+
+    def _validate(self, i: int, msg: JointState) -> float | None:
+        """The saturated motor torque of a well-formed command, or None (rejected, counted)."""
+        joint = self.names[i]
+        if len(msg.name) != 1 or msg.name[0] != joint:
+            self._reject(i, "wrong_joint", f"name {list(msg.name)!r}, expected [{joint!r}]")
+            return None
+        if len(msg.effort) != 1:
+            self._reject(i, "bad_length", f"effort has {len(msg.effort)} values, expected 1")
+            return None
+        x = float(msg.effort[0])
+        if not math.isfinite(x):
+            self._reject(i, "non_finite", f"effort {x}")
+            return None
+        lim = self.limits[i]
+        if x > lim or x < -lim:
+            self.counters["saturated"] += 1
+            x = lim if x > 0 else -lim
+        return x
+
+    def _on_command(self, i: int, msg: JointState) -> None:
+        if self.finished:
+            return
+        value = self._validate(i, msg)
+        if value is None:
+            return
+        ns = common.stamp_ns(msg)
+        if self.braked[i]:
+            self.counters["ignored_braked"] += 1
+            return
+        if self.mode == "lockstep":
+            self._lockstep_command(i, ns, value)
+        else:
+            self._realtime_command(i, ns, value)
+
+    # -----------------------------------------------------------------------------------------
+    # Safe state
+
+    def _engage_safe_state(self, i: int, why: str) -> None:
+        if self.braked[i]:
+            return
+        self.braked[i] = True
+        self.physics.set_brake(i, True)
+        self.safe_state.append(self.names[i])
+        self.counters["timeouts"] += 1
+        self.get_logger().error(
+            f"{self.names[i]}: {why}; safe state at t = "
+            f"{common.ns_to_seconds(self.stamp_ns):.3f} s: brake engaged, motor torque 0, "
+            f"braked for the rest of the run")
+
+    # -----------------------------------------------------------------------------------------
+    # Lockstep
+
+    def _lockstep_command(self, i: int, ns: int, value: float) -> None:
+        current = self.stamp_ns
+        if ns != current:
+            if 0 <= ns < current and ns % self.period_ns == 0 and ns >= current - self.period_ns:
+                self.counters["duplicates"] += 1      # a repeated answer to the previous sample
+                return
+            self._reject(i, "stale", f"stamp {ns} ns, awaiting {current} ns")
+            return
+        if self.got[i]:
+            self.counters["duplicates"] += 1
+            return
+        self.cmd[i] = value
+        self.got[i] = True
+        self.counters["commands_accepted"] += 1
+        if self._all_answered():
+            self._advance_lockstep()
+
+    def _all_answered(self) -> bool:
+        return all(g or b for g, b in zip(self.got, self.braked, strict=True))
+
+    def _advance_lockstep(self) -> None:
+        tau = np.array([0.0 if b else c for c, b in zip(self.cmd, self.braked, strict=True)])
+        if not self._step_physics(tau):
+            return
+        self.got = [False] * self.n
+        self._publish_sample()
+        self._check_duration()
+
+    def _step_physics(self, tau: np.ndarray) -> bool:
+        """Apply ``tau`` (n,) and step one control period; False (and finished) on divergence."""
+        self.physics.set_motor_torques(tau)
+        try:
+            self.physics.step()
+        except SimulationError as exc:
+            self.failure = str(exc)
+            self.get_logger().error(f"stopping: {exc}")
+            self.finish()
+            return False
+        self.k += 1
+        self.counters["steps"] += 1
+        return True
+
+    def _check_duration(self) -> None:
+        if self.duration_ns > 0 and self.stamp_ns >= self.duration_ns:
+            self.finish()
+
+    def _start(self) -> None:
+        self.started = True
+        now = time.monotonic()
+        self.t0 = now
+        self.last_command_wall = [now] * self.n
+        self._publish_sample()
+
+    def _lockstep_tick(self) -> None:
+        if self.finished:
+            return
+        if not self.started:
+            self._start()
+            return
+        if all(self.braked):
+            for _ in range(MAX_FREE_STEPS):
+                if self.finished:
+                    return
+                self._advance_lockstep()
+            return
+        now = time.monotonic()
+        timeout = self.startup_timeout if self.k == 0 else self.command_timeout
+        if now - self.wait_start > timeout:
+            for i in range(self.n):
+                if not self.got[i] and not self.braked[i]:
+                    self._engage_safe_state(
+                        i, f"no command for the sample at t = "
+                           f"{common.ns_to_seconds(self.stamp_ns):.3f} s within {timeout:g} s")
+            if self._all_answered():
+                self._advance_lockstep()
+                return
+        if now - self.last_publish >= REPUBLISH_PERIOD:
+            self._publish_sample(republish=True)
+
+    # -----------------------------------------------------------------------------------------
+    # Real time
+
+    def _realtime_command(self, i: int, ns: int, value: float) -> None:
+        current = self.stamp_ns
+        if ns > current:
+            self._reject(i, "future", f"stamp {ns} ns is after the latest sample {current} ns")
+            return
+        if ns == self.held_ns[i]:
+            self.counters["duplicates"] += 1
+            return
+        if ns < self.held_ns[i]:
+            self._reject(i, "stale", f"stamp {ns} ns is older than the command held "
+                                     f"({self.held_ns[i]} ns)")
+            return
+        if ns < current:
+            self.counters["late"] += 1
+        self.cmd[i] = value
+        self.held_ns[i] = ns
+        self.last_command_wall[i] = time.monotonic()
+        self.counters["commands_accepted"] += 1
+
+    def _realtime_tick(self) -> None:
+        if self.finished:
+            return
+        now = time.monotonic()
+        if not self.started:
+            self._start()
+            self.rt_base_k = 0
+            return
+        for i in range(self.n):
+            if self.braked[i]:
+                continue
+            limit = self.startup_timeout if self.held_ns[i] < 0 else self.command_timeout
+            if now - self.last_command_wall[i] > limit:
+                self._engage_safe_state(i, f"no command within {limit:g} s")
+        due = int((now - self.t0) / self.physics.control_period) + self.rt_base_k - self.k
+        if due > MAX_CATCH_UP:
+            self.counters["overruns"] += due - MAX_CATCH_UP
+            self.rt_base_k -= due - MAX_CATCH_UP
+            due = MAX_CATCH_UP
+        for _ in range(due):
+            self._advance_realtime()
+            if self.finished:
+                return
+
+    def _advance_realtime(self) -> None:
+        current = self.stamp_ns
+        tau = np.zeros(self.n)
+        for i in range(self.n):
+            if self.braked[i]:
+                continue
+            if self.held_ns[i] != current:
+                self.counters["missing"] += 1
+            if self.held_ns[i] >= 0:
+                tau[i] = self.cmd[i]
+                self.applied_ns[i] = self.held_ns[i]
+        if not self._step_physics(tau):
+            return
+        self._publish_sample()
+        self._check_duration()
+
+    # -----------------------------------------------------------------------------------------
+    # End
+
+    def finish(self) -> None:
+        """Stop stepping, log the counters and publish the final status."""
+        if self.finished:
+            return
+        self.finished = True
+        self.timer.cancel()
+        summary = ", ".join(f"{k}={v}" for k, v in self.counters.items() if v)
+        self.get_logger().info(
+            f"finished at t = {common.ns_to_seconds(self.stamp_ns):.3f} s: {summary}"
+            + (f"; safe state: {', '.join(self.safe_state)}" if self.safe_state else ""))
+        self.publish_status()
+        for cb in self.on_finished:
+            cb(self)

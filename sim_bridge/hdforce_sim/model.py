@@ -1,0 +1,276 @@
+"""The MuJoCo model of a chain of harmonic-drive joint modules, built in code (``mujoco.MjSpec``).
+
+Layout (planar, x-y plane, every hinge axis z, gravity ``config.plant.gravity``):
+
+* Module ``i`` has a link body ``<name>_link`` on hinge ``<name>/link`` (the *relative* angle
+  ``r_i`` of its link to the previous link, or to the world for module 0) placed at the end of
+  the previous link, and a rotor body ``<name>_rotor`` on hinge ``<name>/rotor`` (the motor angle
+  ``theta_m_i`` relative to the rotor's stator) with ``rotor_inertia`` about z and ``rotor_mass``
+  on its axis.
+* ``serial`` module: the rotor's stator is the previous link (world for module 0), at the joint.
+  ``base`` module (DESIGN §5): the rotor sits on the world at the origin and its harmonic drive
+  drives the absolute angle of its link (parallelogram or belt). In both cases the module angle
+  is ``q = T r`` (:class:`hdforce.kinematics.PlanarChain`) and the deflection is
+  ``theta_m / N - q``; the spring itself is applied by the passive callback
+  (:mod:`hdforce_sim.passive`), not by MuJoCo elements.
+* A motor actuator ``<name>/motor`` (gear 1, motor-side torque, unlimited: saturation is done
+  by :class:`hdforce_sim.physics.Physics`) on each rotor hinge.
+* Site ``end_effector`` at the end of the last link.
+* Constraint (bilateral, frictionless, DESIGN §5):
+  ``line``: a light slider body (1e-3 kg, gravity compensated) on a slide joint along the line,
+  ``connect`` equality between the end-effector site and the slider's site;
+  ``circle``: the same slider on a hinge arm of the circle's radius about its center;
+  ``joint_cosine``: a ``joint`` equality holding the zero set ``q_j = q*`` of the module angle
+  (for a base-mounted module 1, ``r_1 = q* - r_0`` through the polynomial coefficients).
+  Equalities use solref ``(2 physics_dt, 1)`` and solimp ``(0.9999, 0.9999, 0.001)``.
+* RK4 integrator at ``physics_dt``; contacts disabled (there are no collision geoms).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from hdforce.config import Config
+from hdforce.errors import SimulationError
+from hdforce.harmonic_drive import Compliance
+from hdforce.kinematics import ConstraintFunction, PlanarChain
+
+from .passive import MAXN, PassiveParams, callback_suspended
+
+IntArray = NDArray[np.int64]
+
+#: Mass (kg) of the slider body that carries the constraint.
+SLIDER_MASS = 1e-3
+#: Inertia (kg·m²) of the slider body about its center of mass.
+SLIDER_INERTIA = 1e-8
+#: Equality impedance (DESIGN §5).
+SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
+#: Brake natural frequency times physics_dt (RK4 is accurate well below 1).
+BRAKE_OMEGA_DT = 0.5
+
+
+@dataclass(frozen=True)
+class BuiltModel:
+    """A compiled model and where its pieces live.
+
+    Attributes
+    ----------
+    model : mujoco.MjModel
+    chain : PlanarChain
+    phi : ConstraintFunction
+    constraint : str
+        ``line``, ``circle``, ``joint_cosine`` or ``none`` (what was built).
+    rotor_qadr, rotor_dadr, link_qadr, link_dadr : (n,) int arrays
+        qpos / qvel addresses of each module's rotor and link hinges.
+    actuator : (n,) int array
+        Actuator id of each module's motor.
+    slider_qadr, slider_dadr : int
+        Address of the slider's joint, -1 without one.
+    ee_site : int
+        Site id of the end effector.
+    cosine_angle : float
+        The held module angle q* of a ``joint_cosine`` constraint (rad), NaN otherwise.
+    """
+
+    model: mujoco.MjModel
+    chain: PlanarChain
+    phi: ConstraintFunction
+    constraint: str
+    rotor_qadr: IntArray
+    rotor_dadr: IntArray
+    link_qadr: IntArray
+    link_dadr: IntArray
+    actuator: IntArray
+    slider_qadr: int
+    slider_dadr: int
+    ee_site: int
+    cosine_angle: float
+
+
+def _inertial(body: mujoco.MjsBody, mass: float, com: float, inertia: float) -> None:
+    body.explicitinertial = True
+    body.mass = mass
+    body.ipos = [com, 0.0, 0.0]
+    body.inertia = [inertia, inertia, inertia]
+
+
+def build_model(config: Config, constrained: bool = True) -> BuiltModel:
+    """Build and compile the MuJoCo model of ``config.plant`` (see the module docstring).
+
+    Parameters
+    ----------
+    config : Config
+    constrained : bool
+        False builds free space whatever ``config.constraint`` says.
+
+    Raises
+    ------
+    SimulationError
+        One line, when the configuration cannot be simulated.
+    """
+    robot = config.plant
+    n = len(robot.modules)
+    if n > MAXN:
+        raise SimulationError(f"{config.path}: plant.modules: at most {MAXN} modules can be "
+                              f"simulated, got {n}")
+    chain = PlanarChain(robot)
+    phi = ConstraintFunction(config.constraint, robot)
+    ctype = config.constraint.type if constrained else "none"
+    dt = config.simulation.physics_dt
+
+    spec = mujoco.MjSpec()
+    spec.modelname = config.name
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.compiler.autolimits = True
+    spec.option.timestep = dt
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    spec.option.gravity = [robot.gravity[0], robot.gravity[1], 0.0]
+    spec.option.disableflags = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+
+    world = spec.worldbody
+    parent = world
+    prev_length = 0.0
+    for i, mod in enumerate(robot.modules):
+        stator = world if (mod.mounting == "base" or i == 0) else parent
+        rotor_pos = [0.0 if mod.mounting == "base" else prev_length, 0.0, 0.0]
+        rotor = stator.add_body(name=f"{mod.name}_rotor", pos=rotor_pos)
+        _inertial(rotor, mod.rotor_mass, 0.0, mod.rotor_inertia)
+        rotor.add_joint(name=f"{mod.name}/rotor", type=mujoco.mjtJoint.mjJNT_HINGE,
+                        axis=[0.0, 0.0, 1.0])
+        link = parent.add_body(name=f"{mod.name}_link", pos=[prev_length, 0.0, 0.0])
+        ln = mod.link
+        _inertial(link, ln.mass, ln.com, ln.inertia)
+        link.add_joint(name=f"{mod.name}/link", type=mujoco.mjtJoint.mjJNT_HINGE,
+                       axis=[0.0, 0.0, 1.0])
+        link.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.02, 0.0, 0.0],
+                      fromto=[0.0, 0.0, 0.0, ln.length, 0.0, 0.0], contype=0, conaffinity=0)
+        act = spec.add_actuator(name=f"{mod.name}/motor", target=f"{mod.name}/rotor",
+                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.gainprm[0] = 1.0
+        parent = link
+        prev_length = ln.length
+    parent.add_site(name="end_effector", pos=[prev_length, 0.0, 0.0])
+
+    c = config.constraint
+    cosine_angle = math.nan
+    solref = [2.0 * dt, 1.0]
+    if ctype in ("line", "circle"):
+        if ctype == "line":
+            tangent = [-c.normal[1], c.normal[0], 0.0]
+            slider = world.add_body(name="slider", pos=[c.point[0], c.point[1], 0.0])
+            _inertial(slider, SLIDER_MASS, 0.0, SLIDER_INERTIA)
+            slider.add_joint(name="slider/slide", type=mujoco.mjtJoint.mjJNT_SLIDE,
+                             axis=tangent)
+            slider.add_site(name="slider", pos=[0.0, 0.0, 0.0])
+        else:
+            slider = world.add_body(name="slider", pos=[c.center[0], c.center[1], 0.0])
+            _inertial(slider, SLIDER_MASS, c.radius, SLIDER_INERTIA)
+            slider.add_joint(name="slider/arm", type=mujoco.mjtJoint.mjJNT_HINGE,
+                             axis=[0.0, 0.0, 1.0])
+            slider.add_site(name="slider", pos=[c.radius, 0.0, 0.0])
+        slider.gravcomp = 1.0
+        eq = spec.add_equality(name="constraint", type=mujoco.mjtEq.mjEQ_CONNECT,
+                               objtype=mujoco.mjtObj.mjOBJ_SITE, name1="end_effector",
+                               name2="slider")
+        eq.data = np.zeros(len(eq.data))
+        eq.solref = solref
+        eq.solimp = list(SOLIMP)
+    elif ctype == "joint_cosine":
+        j = phi.joint_index
+        q0 = config.initial.q[c.joint]
+        base_angle = math.acos(-c.offset / c.coefficient)
+        # cos is even and 2 pi periodic: the zero set nearest the initial angle.
+        cands = [s * base_angle + 2.0 * math.pi * k for s in (1.0, -1.0) for k in (-1, 0, 1)]
+        cosine_angle = min(cands, key=lambda a: abs(a - q0))
+        row = chain.T[j]
+        others = [k for k in range(n) if k != j and abs(row[k]) > 1e-12]
+        if abs(row[j] - 1.0) > 1e-12 or len(others) > 1 or any(
+                abs(row[k] - 1.0) > 1e-12 for k in others):
+            raise SimulationError(f"{config.path}: constraint.joint: cannot hold module "
+                                  f"{c.joint!r} with one joint equality")
+        eq = spec.add_equality(name="constraint", type=mujoco.mjtEq.mjEQ_JOINT,
+                               objtype=mujoco.mjtObj.mjOBJ_JOINT, name1=f"{c.joint}/link")
+        poly = np.zeros(len(eq.data))
+        poly[0] = cosine_angle
+        if others:
+            poly[1] = -1.0
+            eq.name2 = f"{robot.modules[others[0]].name}/link"
+        eq.data = poly
+        eq.solref = solref
+        eq.solimp = list(SOLIMP)
+    try:
+        with callback_suspended():
+            model = spec.compile()
+    except Exception as exc:  # mujoco raises ValueError with a multi-line text
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SimulationError(f"{config.path}: cannot build the MuJoCo model: {first}") from None
+
+    def jnt(name: str) -> tuple[int, int]:
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        return int(model.jnt_qposadr[jid]), int(model.jnt_dofadr[jid])
+
+    names = robot.names
+    rot = [jnt(f"{m}/rotor") for m in names]
+    lnk = [jnt(f"{m}/link") for m in names]
+    acts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{m}/motor")
+            for m in names]
+    sq, sd = -1, -1
+    if ctype in ("line", "circle"):
+        sq, sd = jnt("slider/slide" if ctype == "line" else "slider/arm")
+    return BuiltModel(
+        model=model, chain=chain, phi=phi, constraint=ctype,
+        rotor_qadr=np.array([a for a, _ in rot], dtype=np.int64),
+        rotor_dadr=np.array([b for _, b in rot], dtype=np.int64),
+        link_qadr=np.array([a for a, _ in lnk], dtype=np.int64),
+        link_dadr=np.array([b for _, b in lnk], dtype=np.int64),
+        actuator=np.array(acts, dtype=np.int64),
+        slider_qadr=sq, slider_dadr=sd,
+        ee_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
+        cosine_angle=cosine_angle)
+
+
+def compliances(config: Config) -> tuple[Compliance, ...]:
+    """Each module's true compliance law (``config.plant``)."""
+    return tuple(Compliance(m.harmonic_drive, m.gear_ratio) for m in config.plant.modules)
+
+
+def make_params(config: Config, built: BuiltModel) -> PassiveParams:
+    """The passive callback's parameters for ``built`` (brakes released).
+
+    The brake is a spring-damper on the rotor, critically damped at the natural frequency
+    ``BRAKE_OMEGA_DT / physics_dt`` of the rotor inertia alone.
+    """
+    p = PassiveParams()
+    robot = config.plant
+    n = len(robot.modules)
+    p.n = n
+    omega_b = BRAKE_OMEGA_DT / config.simulation.physics_dt
+    for i, (mod, comp) in enumerate(zip(robot.modules, compliances(config), strict=True)):
+        p.rotor_qadr[i] = int(built.rotor_qadr[i])
+        p.rotor_dadr[i] = int(built.rotor_dadr[i])
+        p.link_qadr[i] = int(built.link_qadr[i])
+        p.link_dadr[i] = int(built.link_dadr[i])
+        for j in range(n):
+            p.T[i * MAXN + j] = float(built.chain.T[i, j])
+        hd = mod.harmonic_drive
+        p.N[i] = mod.gear_ratio
+        p.K_fo[i], p.C_f[i], p.K_go[i], p.C_g[i] = hd.K_fo, hd.C_f, hd.K_go, hd.C_g
+        p.tau_lim[i] = comp.tau_model_limit
+        p.d_lim[i] = comp.deflection(comp.tau_model_limit)
+        p.k_end[i] = comp.stiffness(comp.tau_model_limit)
+        fr = mod.friction
+        p.link_viscous[i], p.link_coulomb[i] = fr.link_viscous, fr.link_coulomb
+        p.motor_viscous[i], p.motor_coulomb[i] = fr.motor_viscous, fr.motor_coulomb
+        p.vscale[i] = fr.coulomb_velocity_scale
+        # The rotor turns N times faster: its Coulomb law is smoothed over N times the scale.
+        p.mvscale[i] = fr.coulomb_velocity_scale * mod.gear_ratio
+        p.brake_on[i] = 0
+        p.brake_angle[i] = 0.0
+        p.brake_k[i] = mod.rotor_inertia * omega_b * omega_b
+        p.brake_c[i] = 2.0 * mod.rotor_inertia * omega_b
+    return p

@@ -1,0 +1,233 @@
+"""The free-space baseline τ_free(t) of eq. 15, as data.
+
+Eq. 15 (corrected, DESIGN §6): the constraint torque that module i feels is
+``tau_c_i = tau_free_i(t) - tau_hat_i(t)``, where ``tau_hat_i`` is the joint torque estimated
+(eq. 14) in the constrained run and ``tau_free_i`` the one estimated in a free-space run of the
+same motion. :class:`FreeSpaceBaseline` holds that free-space table: one sample time axis and
+one column of estimated torque per joint, with the joint names and a fingerprint of the
+configuration it was recorded with (so that a stale baseline can be refused).
+
+Interpolation: :meth:`FreeSpaceBaseline.at` is piecewise linear in time and *clamped* at the
+ends (before the first sample it returns the first value, after the last sample the last
+value); it never extrapolates.
+
+File format (``.npz``, read with ``allow_pickle=False``): arrays ``time`` (k,) float64,
+``torque`` (k, n) float64, ``names`` (n,) unicode, ``fingerprint`` 0-d unicode.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hdforce.errors import HdforceError
+
+FloatArray = NDArray[np.float64]
+
+_KEYS = ("time", "torque", "names", "fingerprint")
+
+
+class BaselineError(HdforceError):
+    """A free-space baseline is malformed, unreadable or does not match its configuration.
+
+    The message is one line naming the source (file or ``<memory>``) and the problem.
+    """
+
+    def __init__(self, source: str, problem: str) -> None:
+        self.source = source
+        self.problem = problem
+        super().__init__(f"{source}: free-space baseline: {problem}")
+
+
+@dataclass(frozen=True, eq=False)
+class FreeSpaceBaseline:
+    """Estimated joint torques of a free-space run, τ_free (eq. 15), over time.
+
+    Build one with :meth:`from_samples` or :meth:`load`; the constructor validates too.
+
+    Attributes
+    ----------
+    time : (k,) ndarray
+        Sample times (s), strictly increasing, finite; k >= 1. Read-only.
+    torque : (k, n) ndarray
+        Estimated joint torque τ_free in free space (N·m, link side), finite. Read-only.
+    names : tuple of str
+        The n joint names, in column order (unique, non-empty).
+    fingerprint : str
+        Fingerprint of the configuration the baseline was recorded with (opaque string).
+    source : str
+        Where it came from (file path or ``<memory>``), for error messages.
+    """
+
+    time: FloatArray
+    torque: FloatArray
+    names: tuple[str, ...]
+    fingerprint: str
+    source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        src = self.source
+        time = np.array(self.time, dtype=np.float64, copy=True)
+        torque = np.array(self.torque, dtype=np.float64, copy=True)
+        if time.ndim != 1 or time.shape[0] < 1:
+            raise BaselineError(src, f"time must have shape (k,) with k >= 1, got {time.shape}")
+        k = time.shape[0]
+        if torque.ndim != 2 or torque.shape[0] != k or torque.shape[1] < 1:
+            raise BaselineError(
+                src, f"torque must have shape ({k}, n) with n >= 1, got {torque.shape}")
+        if not np.all(np.isfinite(time)):
+            raise BaselineError(src, "time holds non-finite values")
+        if k > 1 and not np.all(np.diff(time) > 0.0):
+            i = int(np.argmin(np.diff(time) > 0.0))
+            raise BaselineError(src, f"time must be strictly increasing (sample {i + 1}: "
+                                     f"{time[i + 1]:g} s after {time[i]:g} s)")
+        if not np.all(np.isfinite(torque)):
+            i, j = np.argwhere(~np.isfinite(torque))[0]
+            raise BaselineError(src, f"torque holds a non-finite value (sample {i}, column {j})")
+        names = tuple(self.names)
+        if len(names) != torque.shape[1]:
+            raise BaselineError(src, f"{len(names)} names for {torque.shape[1]} torque columns")
+        for nm in names:
+            if not isinstance(nm, str) or not nm:
+                raise BaselineError(src, f"joint names must be non-empty strings, got {nm!r}")
+        if len(set(names)) != len(names):
+            raise BaselineError(src, f"duplicate joint names in {list(names)}")
+        if not isinstance(self.fingerprint, str):
+            raise BaselineError(src, f"fingerprint must be a string, got "
+                                     f"{type(self.fingerprint).__name__}")
+        time.setflags(write=False)
+        torque.setflags(write=False)
+        object.__setattr__(self, "time", time)
+        object.__setattr__(self, "torque", torque)
+        object.__setattr__(self, "names", names)
+        # Python lists for a fast scalar lookup at 1 kHz (bisect on floats, no numpy call).
+        object.__setattr__(self, "_t", time.tolist())
+        object.__setattr__(self, "_cols", [torque[:, j].tolist() for j in range(len(names))])
+
+    # ------------------------------------------------------------------ construction / IO
+
+    @classmethod
+    def from_samples(cls, times: ArrayLike, torques: ArrayLike, names: tuple[str, ...] | list[str],
+                     fingerprint: str) -> FreeSpaceBaseline:
+        """Build from recorded samples.
+
+        Parameters
+        ----------
+        times : (k,) array_like
+            Sample times (s), strictly increasing.
+        torques : (k, n) array_like
+            Estimated free-space joint torques (N·m).
+        names : sequence of n str
+        fingerprint : str
+
+        Raises
+        ------
+        BaselineError
+            If the samples are malformed.
+        """
+        return cls(time=np.asarray(times, dtype=np.float64),
+                   torque=np.asarray(torques, dtype=np.float64),
+                   names=tuple(names), fingerprint=fingerprint)
+
+    def save(self, path: str | Path) -> None:
+        """Write the baseline to ``path`` (``.npz``; numpy appends the suffix if missing)."""
+        np.savez(Path(path), time=self.time, torque=self.torque,
+                 names=np.array(self.names, dtype=np.str_),
+                 fingerprint=np.array(self.fingerprint, dtype=np.str_))
+
+    @classmethod
+    def load(cls, path: str | Path) -> FreeSpaceBaseline:
+        """Read and validate a baseline written by :meth:`save`.
+
+        Raises
+        ------
+        BaselineError
+            One line naming the file: missing, unreadable, not an npz, a key missing, or any
+            of the constructor's checks failing.
+        """
+        src = str(path)
+        try:
+            with np.load(Path(path), allow_pickle=False) as data:
+                missing = [key for key in _KEYS if key not in data.files]
+                if missing:
+                    raise BaselineError(src, f"missing array {missing[0]!r}")
+                time = np.asarray(data["time"])
+                torque = np.asarray(data["torque"])
+                names_arr = np.asarray(data["names"])
+                fp_arr = np.asarray(data["fingerprint"])
+        except FileNotFoundError:
+            raise BaselineError(src, "no such file") from None
+        except BaselineError:
+            raise
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise BaselineError(src, f"not a readable .npz file ({type(exc).__name__})") from None
+        for key, arr in (("time", time), ("torque", torque)):
+            if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+                raise BaselineError(src, f"{key} must be real numbers, got dtype {arr.dtype}")
+        if names_arr.dtype.kind != "U" or names_arr.ndim != 1:
+            raise BaselineError(src, "names must be a 1-d array of strings")
+        if fp_arr.dtype.kind != "U" or fp_arr.ndim != 0:
+            raise BaselineError(src, "fingerprint must be a single string")
+        return cls(time=time.astype(np.float64), torque=torque.astype(np.float64),
+                   names=tuple(str(s) for s in names_arr), fingerprint=str(fp_arr),
+                   source=src)
+
+    def check(self, names: tuple[str, ...], fingerprint: str | None = None) -> None:
+        """Refuse a baseline recorded for other joints or another configuration.
+
+        Raises
+        ------
+        BaselineError
+            If ``names`` differ from :attr:`names`, or ``fingerprint`` is given and differs.
+        """
+        if tuple(names) != self.names:
+            raise BaselineError(self.source, f"recorded for joints {list(self.names)}, "
+                                             f"not {list(names)}")
+        if fingerprint is not None and fingerprint != self.fingerprint:
+            raise BaselineError(self.source, f"stale: fingerprint {self.fingerprint!r} does not "
+                                             f"match the configuration's {fingerprint!r}")
+
+    # ------------------------------------------------------------------ lookup
+
+    @property
+    def n(self) -> int:
+        """Number of joints (columns)."""
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        """Column of joint ``name``; :class:`BaselineError` names the known ones."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise BaselineError(self.source, f"no joint {name!r}; known: "
+                                             f"{', '.join(self.names)}") from None
+
+    def at(self, joint_index: int, t: float) -> float:
+        """τ_free of joint ``joint_index`` at time ``t`` (N·m).
+
+        Linear interpolation between samples, clamped at the ends (constant before the first
+        and after the last sample). A non-finite ``t`` raises :class:`ValueError`.
+        """
+        col: list[float] = self._cols[joint_index]  # type: ignore[attr-defined]
+        times: list[float] = self._t  # type: ignore[attr-defined]
+        if not math.isfinite(t):
+            raise ValueError(f"baseline lookup at non-finite time {t}")
+        if t <= times[0]:
+            return col[0]
+        if t >= times[-1]:
+            return col[-1]
+        i = bisect.bisect_right(times, t)  # times[i-1] <= t < times[i]
+        t0 = times[i - 1]
+        t1 = times[i]
+        w = (t - t0) / (t1 - t0)
+        return col[i - 1] + w * (col[i] - col[i - 1])
+
+    def at_all(self, t: float) -> FloatArray:
+        """τ_free of every joint at time ``t``, shape (n,) (N·m); see :meth:`at`."""
+        return np.array([self.at(j, t) for j in range(self.n)], dtype=np.float64)

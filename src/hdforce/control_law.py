@@ -1,0 +1,379 @@
+"""The whole local law of one joint module (section 4, eq. 45 and the project's corrections).
+
+One :class:`JointModuleLaw` is everything a module computes between reading its two encoders
+and commanding its motor: the torque estimate (eq. 14), the constraint torque (eq. 15), the
+reference (eqs. 75-80), the RBF compensation (eqs. 28-44), the LMI-synthesized dynamic output
+feedback (eqs. 45, 57-60), the force loop and the inner transmission-torque loop. It reads only
+its own :class:`ModuleSample`; everything else comes from the configuration (the *nominal*
+parameters and the task), the gains and the free-space baseline. ``update(sample, dt)`` is
+deterministic: the same samples give bit-identical commands.
+
+Two laws share this class (``controller.law``):
+
+``project`` (default; DESIGN §6, ``docs/paper_mapping.md``)
+    motion in error coordinates ``x = [∫e, e, ė]`` (e = q - q_d) with q̈_d feedforward:
+    ``a = q̈_d + v``, ``v = C_c x_c + D_c x``; link torque
+    ``u = (a - f̂ - ĥ - ω̂) / ĝ - τ_d + z_τ`` with the feedforward ``τ_d = J_Φ,i f_d`` and the
+    integral ``ż_τ = k_τ e_τ`` of the torque error ``e_τ = τ̂_c - τ_d``.
+``paper_literal``
+    eq. 45 as printed (with the project's gains): ``u = (v - f̂ - ĥ + e_τ - ω̂) / ĝ - τ̂_c``.
+
+Both realize the link torque ``u`` through the same inner transmission loop:
+``τ_m = [u + K_T (u - τ̂) - D δ̇] / N + J_m N a``, saturated at the motor's limit.
+
+Nominal model: ``f̂ = f_0 + W_fᵀΦ_f``, ``ĝ = g_0 · ĝ_rbf`` where ``g_0 = 1/M_i0`` and
+``f_0 = -(bias_i + F_i0(q̇_i)) / M_i0`` come from the module's nominal parameters evaluated along
+the *references* of the other modules (every module knows the task; it never sees another
+module's measurement), see :class:`LocalNominalModel`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from hdforce.baseline import FreeSpaceBaseline
+from hdforce.config import Config
+from hdforce.dynamics import ChainDynamics
+from hdforce.estimator import TorqueEstimator
+from hdforce.gains import Gains
+from hdforce.kinematics import ConstraintFunction
+from hdforce.rbf import RbfCompensator
+from hdforce.reference import ReferencePoint, TaskReference
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ModuleSample:
+    """One module's encoder pair for one stamp.
+
+    Attributes
+    ----------
+    stamp : float
+        Simulation time of the sample (s).
+    motor_angle, motor_velocity : float
+        Motor-side encoder (rad, rad/s, before the gear).
+    link_angle, link_velocity : float
+        Link-side encoder (rad, rad/s).
+    """
+
+    stamp: float
+    motor_angle: float
+    motor_velocity: float
+    link_angle: float
+    link_velocity: float
+
+    def is_finite(self) -> bool:
+        return all(math.isfinite(v) for v in (self.stamp, self.motor_angle,
+                                               self.motor_velocity, self.link_angle,
+                                               self.link_velocity))
+
+
+@dataclass(frozen=True)
+class ModuleTelemetry:
+    """What a module reports about itself for one step (all link side unless noted).
+
+    Attributes
+    ----------
+    tau_hat : estimated transmitted joint torque τ̂ (N·m), eq. 14
+    tau_c_hat : estimated constraint torque τ̂_c (N·m), eq. 15 (0 without a baseline)
+    tau_d : desired constraint torque J_Φ,i f_d (N·m)
+    f_d : desired constraint force (N)
+    q_d, qdot_d, qddot_d : reference (rad, rad/s, rad/s²)
+    e, e_int, e_dot : position error, its integral, its rate (rad, rad·s, rad/s)
+    v : output of the dynamic output-feedback controller (rad/s²)
+    f_hat, g_hat, h_hat, omega_hat : RBF compensator outputs (rad/s², 1/(kg·m²), rad/s², rad/s²)
+    z_tau : force-loop integral (N·m)
+    u : commanded link torque (N·m)
+    motor_torque : motor command after saturation (N·m, motor side)
+    saturated : 1.0 when the motor command saturated, else 0.0
+    estimate_flag : 1.0 when the torque estimate saturated or was invalid, else 0.0
+    """
+
+    tau_hat: float
+    tau_c_hat: float
+    tau_d: float
+    f_d: float
+    q_d: float
+    qdot_d: float
+    qddot_d: float
+    e: float
+    e_int: float
+    e_dot: float
+    v: float
+    f_hat: float
+    g_hat: float
+    h_hat: float
+    omega_hat: float
+    z_tau: float
+    u: float
+    motor_torque: float
+    saturated: float
+    estimate_flag: float
+
+    @staticmethod
+    def field_names() -> tuple[str, ...]:
+        return tuple(f.name for f in fields(ModuleTelemetry))
+
+    def values(self) -> list[float]:
+        return [float(getattr(self, name)) for name in self.field_names()]
+
+
+@dataclass(frozen=True)
+class ModuleCommand:
+    """The answer to one sample.
+
+    Attributes
+    ----------
+    stamp : float
+        The stamp of the sample it answers (s).
+    motor_torque : float
+        Motor torque (N·m, motor side), saturated at the module's limit.
+    telemetry : ModuleTelemetry
+    """
+
+    stamp: float
+    motor_torque: float
+    telemetry: ModuleTelemetry
+
+
+class LocalNominalModel:
+    """Nominal rigid-link terms of one module (eqs. 20-21) along the task.
+
+    The module evaluates the nominal chain model with its own measured angle and velocity and
+    the other modules at their references (which every module computes from the
+    configuration): ``M_i0 = M_ii``, ``bias_i = [C q̇ + G]_i + Σ_{j≠i} M_ij q̈_d,j``.
+
+    Parameters
+    ----------
+    config : Config
+    joint : str
+    """
+
+    def __init__(self, config: Config, joint: str) -> None:
+        self.index = config.nominal.index(joint)
+        self.dynamics = ChainDynamics(config.nominal)
+        mod = config.nominal.module(joint)
+        self.viscous = mod.friction.link_viscous
+        self.coulomb = mod.friction.link_coulomb
+        self.v_scale = mod.friction.coulomb_velocity_scale
+        n = self.dynamics.n
+        self._q = [0.0] * n
+        self._qd = [0.0] * n
+
+    def terms(self, q_i: float, qdot_i: float, ref: ReferencePoint) -> tuple[float, float]:
+        """(M_i0 in kg·m², nominal torque demand bias_i + F_i0 in N·m) at this state."""
+        i = self.index
+        qv = self._q
+        qdv = self._qd
+        qv[:] = ref.q_d.tolist()
+        qdv[:] = ref.qdot_d.tolist()
+        qv[i] = q_i
+        qdv[i] = qdot_i
+        M_ii, rest = self.dynamics.row(i, qv, qdv, ref.qddot_d.tolist())
+        friction = self.viscous * qdot_i + self.coulomb * math.tanh(qdot_i / self.v_scale)
+        return M_ii, rest + friction
+
+
+class JointModuleLaw:
+    """The local law of module ``joint``.
+
+    Parameters
+    ----------
+    config : Config
+        Uses ``config.nominal`` (never ``config.plant``), ``config.task``,
+        ``config.constraint`` and ``config.controller``.
+    joint : str
+        The module's name.
+    gains : Gains
+        The LMI-synthesized controller (A_c, B_c, C_c, D_c, P).
+    baseline : FreeSpaceBaseline or None
+        τ_free of eq. 15. Without it the module does no force control (free-space runs, used
+        to record the baseline).
+    """
+
+    def __init__(self, config: Config, joint: str, gains: Gains,
+                 baseline: FreeSpaceBaseline | None) -> None:
+        self.config = config
+        self.joint = joint
+        self.index = config.nominal.index(joint)
+        ctrl = config.controller
+        self.law = ctrl.law
+        mod = config.nominal.module(joint)
+        self.gear_ratio = mod.gear_ratio
+        self.rotor_inertia = mod.rotor_inertia
+        self.motor_viscous = mod.friction.motor_viscous
+        self.motor_coulomb = mod.friction.motor_coulomb
+        self.motor_v_scale = mod.friction.coulomb_velocity_scale * mod.gear_ratio
+        self.torque_limit = mod.motor_torque_limit
+        self.estimator = TorqueEstimator(mod, ctrl.estimator)
+        self.reference = TaskReference(config)
+        self.nominal = LocalNominalModel(config, joint)
+        self.constraint = ConstraintFunction(config.constraint, config.nominal)
+        self.baseline = baseline
+        self.baseline_index = baseline.index(joint) if baseline is not None else -1
+        self.force_control = baseline is not None and self.constraint.active
+        self.k_tau = ctrl.force.integral_gain
+        self.force_feedforward = ctrl.force.feedforward
+        self.K_T = ctrl.transmission.torque_gain
+        self.D_T = ctrl.transmission.damping
+        # The g network learns a dimensionless multiplier of the nominal g_0 = 1/M_i0.
+        self.rbf = RbfCompensator(ctrl.rbf, 1.0)
+        self.gains = gains
+        A_c, B_c, C_c, D_c = gains.A_c, gains.B_c, gains.C_c, gains.D_c
+        nx = B_c.shape[1]
+        if A_c.shape[0] != A_c.shape[1] or B_c.shape[0] != A_c.shape[0] or \
+                C_c.shape != (1, A_c.shape[0]) or D_c.shape != (1, nx) or nx != 3:
+            raise ValueError(f"gains have shapes A_c {A_c.shape}, B_c {B_c.shape}, C_c "
+                             f"{C_c.shape}, D_c {D_c.shape}: expected a SISO-input controller "
+                             f"on the 3 error states [∫e, e, ė]")
+        self.nc = A_c.shape[0]
+        self.C_c = C_c[0].copy()
+        self.D_c = D_c[0].copy()
+        # Adaptation signal s = B_eᵀ P₁ x_e (eqs. 41-44 corrected), x_e = [x; x_c].
+        B_e = gains.B_e if gains.B_e.size else np.eye(3 + self.nc)[:, [2]]
+        self._s_row = (B_e.T @ gains.P)[0].copy()
+        self._dt_cache = -1.0
+        self._Ad = np.eye(self.nc)
+        self._Bd = np.zeros((self.nc, nx))
+        self._A_c = A_c.copy()
+        self._B_c = B_c.copy()
+        # State, allocated once.
+        self.x_c = np.zeros(self.nc)
+        self._x = np.zeros(3)
+        self._x_e = np.zeros(3 + self.nc)
+        self._abs_x = np.zeros(3)
+        self.e_int = 0.0
+        self.z_tau = 0.0
+        self.last_motor_torque = 0.0
+        self.last_command: ModuleCommand | None = None
+        self.steps = 0
+
+    # ------------------------------------------------------------------------------------
+
+    def reset(self, sample: ModuleSample | None = None) -> None:
+        """Clear every state: controller, integrals, RBF weights, estimator."""
+        self.x_c[:] = 0.0
+        self.e_int = 0.0
+        self.z_tau = 0.0
+        self.last_motor_torque = 0.0
+        self.last_command = None
+        self.steps = 0
+        self.rbf.reset()
+        self.estimator.reset()
+
+    def _discretize(self, dt: float) -> None:
+        """Zero-order-hold discretization of (A_c, B_c) for step ``dt`` (cached)."""
+        n, m = self._B_c.shape
+        big = np.zeros((n + m, n + m))
+        big[:n, :n] = self._A_c * dt
+        big[:n, n:] = self._B_c * dt
+        E = scipy.linalg.expm(big)
+        self._Ad = E[:n, :n].copy()
+        self._Bd = E[:n, n:].copy()
+        self._dt_cache = dt
+
+    def update(self, sample: ModuleSample, dt: float) -> ModuleCommand:
+        """One control step: the command answering ``sample``.
+
+        Parameters
+        ----------
+        sample : ModuleSample
+            Finite values (the node rejects others before calling).
+        dt : float
+            Time (s) until the next sample: the period over which the command is held.
+        """
+        if not dt > 0.0 or not math.isfinite(dt):
+            raise ValueError(f"dt must be a positive finite number, got {dt}")
+        if dt != self._dt_cache:
+            self._discretize(dt)
+        t = sample.stamp
+        q = sample.link_angle
+        qdot = sample.link_velocity
+        i = self.index
+        # Torque estimate (eq. 14) with the command in force while the sample was taken.
+        est = self.estimator.estimate(sample.motor_angle, q, self.last_motor_torque)
+        tau_hat = est.tau
+        ref = self.reference.at(t)
+        q_d = float(ref.q_d[i])
+        qdot_d = float(ref.qdot_d[i])
+        qddot_d = float(ref.qddot_d[i])
+        e = q - q_d
+        e_dot = qdot - qdot_d
+        x = self._x
+        x[0] = self.e_int
+        x[1] = e
+        x[2] = e_dot
+        # Dynamic output feedback (eq. 45, first line): v = C_c x_c + D_c ȳ, ȳ = x.
+        v = float(self.C_c @ self.x_c + self.D_c @ x)
+        # Nominal model and RBF compensation (eqs. 30, 34, 35).
+        M0, demand = self.nominal.terms(q, qdot, ref)
+        g0 = 1.0 / M0
+        f0 = -demand / M0
+        np.abs(x, out=self._abs_x)
+        rbf = self.rbf.outputs(q, qdot, self._abs_x)
+        f_hat = f0 + rbf.f_hat
+        g_hat = g0 * rbf.g_hat
+        h_hat = rbf.h_hat
+        omega_hat = rbf.omega_hat
+        # Force: τ_d = J_Φ,i f_d (eq. 18), τ̂_c = τ_free - τ̂ (eq. 15 corrected).
+        f_d = ref.f_d if self.constraint.active else 0.0
+        tau_d = 0.0
+        tau_c_hat = 0.0
+        e_tau = 0.0
+        if self.force_control and self.baseline is not None:
+            ref_q = self._nominal_q(q, ref)
+            tau_d = float(self.constraint.jacobian(ref_q)[i]) * f_d
+            tau_c_hat = self.baseline.at(self.baseline_index, t) - tau_hat
+            e_tau = tau_c_hat - tau_d          # eq. 46
+        if self.law == "project":
+            a = qddot_d + v
+            u = (a - f_hat - h_hat - omega_hat) / g_hat
+            if self.force_control:
+                u += (-tau_d if self.force_feedforward else 0.0) + self.z_tau
+        else:
+            # eq. 45 as printed (with the project's gains and error coordinates).
+            a = v
+            u = (v - f_hat - h_hat + e_tau - omega_hat) / g_hat - tau_c_hat
+        # Inner transmission-torque loop and rotor inertia feedforward (motor side).
+        delta_dot = sample.motor_velocity / self.gear_ratio - qdot
+        N = self.gear_ratio
+        tau_m = (u + self.K_T * (u - tau_hat) - self.D_T * delta_dot) / N \
+            + self.rotor_inertia * N * a \
+            + self.motor_viscous * sample.motor_velocity \
+            + self.motor_coulomb * math.tanh(sample.motor_velocity / self.motor_v_scale)
+        saturated = abs(tau_m) > self.torque_limit
+        if saturated:
+            tau_m = math.copysign(self.torque_limit, tau_m)
+        # State updates (held over dt).
+        xe = self._x_e
+        xe[:3] = x
+        xe[3:] = self.x_c
+        s = float(self._s_row @ xe)            # B_eᵀ P₁ x_e (eqs. 41-44, corrected)
+        self.rbf.adapt(s, q, qdot, self._abs_x, g0 * (u + tau_c_hat), dt)
+        self.x_c = self._Ad @ self.x_c + self._Bd @ x
+        self.e_int += e * dt
+        if self.force_control and not saturated:
+            self.z_tau += self.k_tau * e_tau * dt
+        self.last_motor_torque = tau_m
+        self.steps += 1
+        tele = ModuleTelemetry(
+            tau_hat=tau_hat, tau_c_hat=tau_c_hat, tau_d=tau_d, f_d=f_d, q_d=q_d,
+            qdot_d=qdot_d, qddot_d=qddot_d, e=e, e_int=x[0], e_dot=e_dot, v=v, f_hat=f_hat,
+            g_hat=g_hat, h_hat=h_hat, omega_hat=omega_hat, z_tau=self.z_tau, u=u,
+            motor_torque=tau_m, saturated=1.0 if saturated else 0.0,
+            estimate_flag=1.0 if est.flagged else 0.0)
+        cmd = ModuleCommand(stamp=t, motor_torque=tau_m, telemetry=tele)
+        self.last_command = cmd
+        return cmd
+
+    def _nominal_q(self, q_i: float, ref: ReferencePoint) -> FloatArray:
+        """The configuration the module assumes: its own angle, the others' references."""
+        qv = np.array(ref.q_d, dtype=float)
+        qv[self.index] = q_i
+        return qv

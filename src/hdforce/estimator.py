@@ -1,0 +1,234 @@
+"""Torque estimation of one joint module from its two encoders (section 2), plain numpy.
+
+Deflection (eqs. 1-6 with θ_err = 0, in the project's sign convention of
+:mod:`hdforce.harmonic_drive`)::
+
+    delta = theta_m / N - q                                          (eq. 5, eq. 4 folded in)
+
+where ``theta_m`` is the motor-side encoder angle (before the gear), ``q`` the link-side
+encoder angle and N the gear ratio. By eq. 6, ``delta`` is the flexspline torsion plus the
+wave-generator torsion seen through the gear (eq. 13, project signs)::
+
+    delta = arctan(C_f tau_f) / (C_f K_fo) + dtheta_g(tau_g) / N
+
+Joint torque estimate, eq. 14 with the corrected prefactor 1/C_f (DESIGN §6; the paper prints
+1/C_g) and the project's sign convention::
+
+    tau_f = (1 / C_f) tan(C_f K_fo (delta - dtheta_g(tau_g) / N))     (eq. 14 corrected)
+
+with ``dtheta_g`` the wave-generator torsion of eq. 12
+(:meth:`~hdforce.harmonic_drive.Compliance.wave_generator_torsion`). The wave-generator torque
+``tau_g`` (motor side) is taken, per ``EstimatorParams.wave_generator_torque``, as
+
+``"command"``
+    the module's own motor torque command (the paper's approximation, below eq. 14): exact in
+    steady state without rotor friction/inertia; off by the rotor's inertial and friction
+    torque otherwise. The error this causes is bounded by the wave-generator term (see
+    :meth:`TorqueEstimator.command_mode_error_bound`).
+``"consistent"``
+    ``tau_g = tau_f / N`` solved together with ``tau_f``, i.e. the exact inverse of eq. 13
+    (:meth:`~hdforce.harmonic_drive.Compliance.torque_from_deflection`). Ignores the command.
+
+Saturation near tan's pole. The flexspline law's torque goes to infinity as the tan argument
+goes to ±π/2. The estimate is clipped where the argument reaches
+``saturation_fraction · π/2``, i.e. at ``|tau_f| = tau_sat = tan(saturation_fraction·π/2)/C_f``
+(3.18e3 N·m for C_f = 0.01, fraction 0.98), and :attr:`TorqueEstimate.saturated` is set. The
+output is always finite.
+
+Non-finite input (NaN/inf encoder angle, or a non-finite command in ``"command"`` mode): the
+estimator does **not** propagate NaN. It returns the *last valid* estimate (0 N·m and 0 rad
+before any valid sample) with :attr:`TorqueEstimate.invalid` set, and counts the event in
+:attr:`TorqueEstimator.invalid_count`. The caller (control law) decides what to do with a
+flagged estimate (hold, fault, safe state); :attr:`TorqueEstimate.flagged` is the one test.
+
+Constraint torque, eq. 15 corrected (DESIGN §6): with τ_c the environment's torque on the
+robot (eq. 17), ``tau_c_hat = tau_free(t) - tau_hat`` where ``tau_free`` is the torque the
+same motion needed in free space (a :class:`~hdforce.baseline.FreeSpaceBaseline`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from hdforce.baseline import FreeSpaceBaseline
+from hdforce.config import EstimatorParams, ModuleParams
+from hdforce.harmonic_drive import Compliance
+
+
+@dataclass(frozen=True)
+class TorqueEstimate:
+    """One torque estimate of one module.
+
+    Attributes
+    ----------
+    tau : float
+        Estimated transmitted (flexspline) joint torque τ̂ (N·m, link side), always finite.
+    deflection : float
+        Link-side deflection ``theta_m / N - q`` (rad) it was computed from (the last valid
+        one when ``invalid``).
+    saturated : bool
+        The tan argument of eq. 14 reached ``saturation_fraction · π/2``: ``tau`` is clipped
+        at ±tau_sat and is only a bound on the true torque.
+    invalid : bool
+        The input was not finite; ``tau`` and ``deflection`` are the last valid values.
+    """
+
+    tau: float
+    deflection: float
+    saturated: bool
+    invalid: bool = False
+
+    @property
+    def flagged(self) -> bool:
+        """True when the estimate is not a plain model inversion (saturated or invalid)."""
+        return self.saturated or self.invalid
+
+
+class TorqueEstimator:
+    """Joint torque estimator of one module (eqs. 5, 13, 14 corrected).
+
+    Parameters
+    ----------
+    module : ModuleParams
+        The module's *nominal* parameters (gear ratio, harmonic-drive compliance).
+    params : EstimatorParams
+        ``wave_generator_torque`` ("command" | "consistent") and ``saturation_fraction``.
+
+    Attributes
+    ----------
+    compliance : Compliance
+        The compliance law used (eqs. 9-13).
+    tau_sat : float
+        Magnitude (N·m) at which the estimate saturates.
+    invalid_count, saturated_count : int
+        Number of invalid / saturated estimates since the last :meth:`reset`.
+    """
+
+    def __init__(self, module: ModuleParams, params: EstimatorParams) -> None:
+        if not 0.0 < params.saturation_fraction < 1.0:
+            raise ValueError(f"saturation_fraction must be in (0, 1), got "
+                             f"{params.saturation_fraction}")
+        if params.wave_generator_torque not in ("command", "consistent"):
+            raise ValueError(f"unknown wave_generator_torque {params.wave_generator_torque!r}")
+        self.compliance = Compliance(module.harmonic_drive, module.gear_ratio)
+        self.gear_ratio = float(module.gear_ratio)
+        self.mode = params.wave_generator_torque
+        hd = module.harmonic_drive
+        self._C_f = float(hd.C_f)
+        self._CfKfo = float(hd.C_f * hd.K_fo)
+        #: largest |tan argument| of eq. 14 before saturation (rad)
+        self.arg_max = params.saturation_fraction * math.pi / 2.0
+        self.tau_sat = math.tan(self.arg_max) / self._C_f
+        # consistent mode: the deflection at which the exact inverse reaches tau_sat
+        self._delta_sat = self.compliance.deflection(self.tau_sat)
+        self._last_tau = 0.0
+        self._last_delta = 0.0
+        self.invalid_count = 0
+        self.saturated_count = 0
+
+    def reset(self) -> None:
+        """Forget the held estimate and the counters."""
+        self._last_tau = 0.0
+        self._last_delta = 0.0
+        self.invalid_count = 0
+        self.saturated_count = 0
+
+    def deflection(self, motor_angle: float, link_angle: float) -> float:
+        """Link-side deflection ``theta_m / N - q`` (rad), eq. 5 in the project's convention."""
+        return motor_angle / self.gear_ratio - link_angle
+
+    def wave_generator_correction(self, tau_g: float) -> float:
+        """Wave-generator torsion seen on the link side, ``dtheta_g(tau_g) / N`` (rad), eq. 12."""
+        return self.compliance.wave_generator_torsion(tau_g) / self.gear_ratio
+
+    def command_mode_error_bound(self) -> float:
+        """Bound on the link-side deflection error (rad) of ``"command"`` mode.
+
+        Whatever ``tau_g`` the command implies, the wave-generator term of eq. 13 lies in
+        ``±1/(C_g K_go N)``, so assuming the wrong one shifts the flexspline deflection by at
+        most twice that.
+        """
+        p = self.compliance.params
+        return 2.0 / (p.C_g * p.K_go * self.gear_ratio)
+
+    def estimate(self, motor_angle: float, link_angle: float,
+                 motor_command: float = 0.0) -> TorqueEstimate:
+        """Estimate the joint torque from one encoder pair.
+
+        Parameters
+        ----------
+        motor_angle : float
+            Motor-side encoder angle theta_m (rad, before the gear).
+        link_angle : float
+            Link-side encoder angle q (rad).
+        motor_command : float
+            The motor torque command (N·m, motor side) in force while the sample was taken;
+            used as tau_g in ``"command"`` mode, ignored in ``"consistent"`` mode.
+
+        Returns
+        -------
+        TorqueEstimate
+            Finite in every case; see the module docstring for saturation and invalid input.
+        """
+        delta = motor_angle / self.gear_ratio - link_angle
+        bad = not math.isfinite(delta) or (self.mode == "command"
+                                           and not math.isfinite(motor_command))
+        if bad:
+            self.invalid_count += 1
+            return TorqueEstimate(self._last_tau, self._last_delta, False, True)
+        if self.mode == "command":
+            # eq. 14 corrected: tau_f = (1/C_f) tan(C_f K_fo (delta - dtheta_g(tau_g)/N))
+            arg = self._CfKfo * (delta - self.compliance.wave_generator_torsion(
+                motor_command) / self.gear_ratio)
+            saturated = abs(arg) >= self.arg_max
+            if saturated:
+                tau = math.copysign(self.tau_sat, arg)
+            else:
+                tau = math.tan(arg) / self._C_f
+        else:
+            # eq. 13 inverted with tau_g = tau_f / N (the flexspline's tan argument is
+            # arctan(C_f tau_f), so |arg| >= arg_max  <=>  |tau_f| >= tau_sat)
+            saturated = abs(delta) >= self._delta_sat
+            if saturated:
+                tau = math.copysign(self.tau_sat, delta)
+            else:
+                tau = self.compliance.torque_from_deflection(delta)
+        if saturated:
+            self.saturated_count += 1
+        self._last_tau = tau
+        self._last_delta = delta
+        return TorqueEstimate(tau, delta, saturated, False)
+
+
+def constraint_torque(tau_hat: float, tau_free: float) -> float:
+    """Eq. 15 corrected (DESIGN §6): τ̂_c = τ_free - τ̂ (N·m).
+
+    τ_c is the environment's torque on the robot (eq. 17: ``M q̈ + ... = u + τ_c``): with the
+    same motion, ``u_free = u_constrained + τ_c``.
+    """
+    return tau_free - tau_hat
+
+
+class ConstraintTorqueEstimator:
+    """τ̂_c of one module from its torque estimate and a free-space baseline (eq. 15).
+
+    Parameters
+    ----------
+    baseline : FreeSpaceBaseline
+        τ_free over time for the configuration's joints.
+    joint : str
+        The module's name (its column in the baseline).
+    """
+
+    def __init__(self, baseline: FreeSpaceBaseline, joint: str) -> None:
+        self.baseline = baseline
+        self.joint_index = baseline.index(joint)
+
+    def tau_free(self, t: float) -> float:
+        """Free-space torque (N·m) at time ``t`` (s), interpolated, clamped at the ends."""
+        return self.baseline.at(self.joint_index, t)
+
+    def update(self, tau_hat: float, t: float) -> float:
+        """τ̂_c = τ_free(t) - τ̂ (N·m) for the module's estimate ``tau_hat`` at time ``t``."""
+        return self.baseline.at(self.joint_index, t) - tau_hat

@@ -1,0 +1,205 @@
+"""Metrics and figures of a run, from its recorded streams (plain numpy + matplotlib).
+
+The streams are the simulator's ground truth (evaluation only: no controller ever reads it)
+and each module's telemetry, aligned by stamp. :func:`compute_metrics` gives the numbers of
+``metrics.json``; :func:`plot_run` draws figures like the paper's Figs. 5-10.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hdforce.config import Config
+from hdforce.reference import TaskReference
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class RunRecord:
+    """Time series of one run, aligned on the sample stamps.
+
+    Attributes
+    ----------
+    names : tuple of str
+        Joint names.
+    time : (k,) array
+        Stamps (s) of the samples with ground truth.
+    link_angle, joint_torque : (k, n) arrays
+        True module angles (rad) and true transmitted torques (N·m).
+    constraint_force : (k,) array
+        True constraint force f (N).
+    tau_hat : (k, n) array
+        Each module's torque estimate for the same stamp (NaN where none came).
+    motor_torque : (k, n) array
+        Applied motor torques (N·m, motor side).
+    telemetry : dict name -> (k, n_fields) array, optional
+        Raw telemetry per joint (NaN rows where missing).
+    """
+
+    names: tuple[str, ...]
+    time: FloatArray
+    link_angle: FloatArray
+    joint_torque: FloatArray
+    constraint_force: FloatArray
+    tau_hat: FloatArray
+    motor_torque: FloatArray
+    telemetry: dict[str, FloatArray] = field(default_factory=dict)
+    telemetry_fields: tuple[str, ...] = ()
+
+
+def _stats(x: FloatArray) -> dict[str, float]:
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"max": math.nan, "rms": math.nan}
+    return {"max": float(np.max(np.abs(x))), "rms": float(np.sqrt(np.mean(x * x)))}
+
+
+def reference_series(config: Config, time: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(q_d (k, n), f_d (k,)) of the configuration's task at ``time``."""
+    ref = TaskReference(config)
+    qd = np.zeros((time.size, len(config.joint_names)))
+    fd = np.zeros(time.size)
+    for k, t in enumerate(time):
+        p = ref.at(float(t))
+        qd[k] = p.q_d
+        fd[k] = p.f_d if config.constraint.active else 0.0
+    return qd, fd
+
+
+def compute_metrics(config: Config, record: RunRecord, window: tuple[float, float],
+                    loop: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``metrics.json`` content of a run.
+
+    Parameters
+    ----------
+    config : Config
+    record : RunRecord
+    window : (t0, t1)
+        Evaluation window (s).
+    loop : mapping
+        ``mode``, ``processes``, ``cycles``, ``real_time_factor``, ``missed_commands`` and any
+        other loop figures, copied as given.
+    """
+    t = record.time
+    sel = (t >= window[0]) & (t <= window[1])
+    qd, fd = reference_series(config, t)
+    pos_err = record.link_angle - qd
+    tau_err = record.tau_hat - record.joint_torque
+    metrics: dict[str, Any] = {
+        "config": config.name,
+        "config_path": config.path,
+        "law": config.controller.law,
+        "duration_s": float(t[-1]) if t.size else 0.0,
+        "window_s": [float(window[0]), float(window[1])],
+        "samples_in_window": int(np.count_nonzero(sel)),
+    }
+    if config.constraint.active:
+        metrics["force_error_n"] = _stats((record.constraint_force - fd)[sel])
+    else:
+        metrics["force_error_n"] = {"max": math.nan, "rms": math.nan}
+    metrics["position_error_rad"] = {
+        j: _stats(pos_err[sel, i]) for i, j in enumerate(record.names)}
+    te: dict[str, Any] = {}
+    for i, j in enumerate(record.names):
+        s = _stats(tau_err[sel, i])
+        peak = float(np.max(np.abs(record.joint_torque[sel, i]))) if np.any(sel) else math.nan
+        s["peak_true_torque"] = peak
+        s["rms_percent_of_peak"] = 100.0 * s["rms"] / peak if peak > 0 else math.nan
+        te[j] = s
+    metrics["torque_estimate_error_nm"] = te
+    metrics["loop"] = dict(loop)
+    return metrics
+
+
+def plot_run(config: Config, record: RunRecord, out_dir: Path, prefix: str = "") -> list[Path]:
+    """Figures like the paper's: position tracking, position error, force tracking and error,
+    torque estimate. Returns the PNG paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t = record.time
+    qd, fd = reference_series(config, t)
+    paths: list[Path] = []
+    n = len(record.names)
+
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True, squeeze=False)
+    for i, j in enumerate(record.names):
+        ax = axes[i, 0]
+        ax.plot(t, qd[:, i], "r--", label=f"{j} desired")
+        ax.plot(t, record.link_angle[:, i], "b-", lw=0.9, label=f"{j} actual")
+        ax.set_ylabel("angle (rad)")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(f"{config.name}: position tracking")
+    fig.tight_layout()
+    p = out_dir / f"{prefix}position_tracking.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.4 * n), sharex=True, squeeze=False)
+    for i, j in enumerate(record.names):
+        ax = axes[i, 0]
+        ax.plot(t, 1e3 * (record.link_angle[:, i] - qd[:, i]), "b-", lw=0.9)
+        ax.set_ylabel(f"{j} error (mrad)")
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(f"{config.name}: position tracking error")
+    fig.tight_layout()
+    p = out_dir / f"{prefix}position_error.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    if config.constraint.active:
+        fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
+        axes[0].plot(t, fd, "r--", label="desired f_d")
+        axes[0].plot(t, record.constraint_force, "b-", lw=0.9, label="actual f")
+        axes[0].set_ylabel("force (N)")
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[0].grid(True, alpha=0.3)
+        axes[1].plot(t, record.constraint_force - fd, "b-", lw=0.9)
+        axes[1].set_ylabel("force error (N)")
+        axes[1].set_xlabel("time (s)")
+        axes[1].grid(True, alpha=0.3)
+        late = t >= min(5.0, t[-1]) if t.size else t
+        if np.any(late):
+            err = np.abs(record.constraint_force[late] - fd[late])
+            lim = float(np.nanmax(err)) if np.any(np.isfinite(err)) else 1.0
+            axes[1].set_ylim(-1.5 * lim - 1e-6, 1.5 * lim + 1e-6)
+            axes[1].set_title("error (y axis scaled to t >= 5 s)", fontsize=8)
+        fig.suptitle(f"{config.name}: force tracking")
+        fig.tight_layout()
+        p = out_dir / f"{prefix}force_tracking.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.4 * n), sharex=True, squeeze=False)
+    for i, j in enumerate(record.names):
+        ax = axes[i, 0]
+        ax.plot(t, record.joint_torque[:, i], "r--", label="true")
+        ax.plot(t, record.tau_hat[:, i], "b-", lw=0.8, label="estimated (eq. 14)")
+        ax.set_ylabel(f"{j} torque (N·m)")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(f"{config.name}: joint torque estimate")
+    fig.tight_layout()
+    p = out_dir / f"{prefix}torque_estimate.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths

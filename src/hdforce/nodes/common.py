@@ -1,0 +1,207 @@
+"""Shared ROS 2 utilities of the hdforce nodes: discovery, QoS, topic names, stamps, JointState.
+
+Everything here is a thin helper around rclpy message types; no control or physics logic.
+
+Discovery
+    :func:`ensure_local_discovery` must be called before every ``rclpy.init`` of the project:
+    it sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value, so that no
+    discovery traffic leaves the machine (DESIGN §4).
+QoS
+    :data:`CONTROL_QOS` (reliable, keep last 10, volatile) for the encoder and command topics: it
+    lost 0 of 5,000 messages at 1 kHz across processes, where best effort depth 1 lost ~1.4 %
+    (DESIGN §4). :data:`TRUTH_QOS` is the same profile for the ``/sim/*`` ground truth.
+Stamps
+    Simulation time is handled as integer nanoseconds (``int``) so that a sample's stamp and the
+    stamp of the command answering it compare exactly (no float round trip): sample ``k`` of a
+    run with control period ``period_ns`` has stamp ``k * period_ns``.
+JointState
+    :func:`joint_state` fills a message from Python lists (cheaper than numpy arrays: ~8 µs vs
+    ~14 µs, DESIGN §4). Encoder messages carry no effort (the system is torque-sensorless).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+
+from builtin_interfaces.msg import Time
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+#: Environment variable that limits DDS discovery (DESIGN §4).
+DISCOVERY_RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+
+#: Reliable, keep last 10, volatile: the encoder and command topics (DESIGN §4).
+CONTROL_QOS = QoSProfile(  # type: ignore[no-untyped-call]
+    reliability=ReliabilityPolicy.RELIABLE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: Ground truth and status topics: same profile as the control topics.
+TRUTH_QOS = QoSProfile(  # type: ignore[no-untyped-call]
+    reliability=ReliabilityPolicy.RELIABLE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: ``event_callbacks=`` of publishers / subscriptions on the 1 kHz path: no QoS event handlers.
+#: rclpy's default handlers (incompatible QoS / type warnings) add two entities per publisher or
+#: subscription to every executor wait set, which is rebuilt on each ``spin_once``; without
+#: them the lockstep loop runs markedly faster (``scripts/bench_bridge.py``). The price: a
+#: peer with incompatible QoS is not warned about.
+QUIET_PUBLISHER = PublisherEventCallbacks(use_default_callbacks=False)
+QUIET_SUBSCRIPTION = SubscriptionEventCallbacks(use_default_callbacks=False)
+
+#: Simulation time (rosgraph_msgs/Clock).
+CLOCK_TOPIC = "/clock"
+#: sensor_msgs/JointState: name = joints, position = true module angles (rad), velocity (rad/s),
+#: effort = true transmitted joint torques (N·m, link side).
+JOINT_TRUTH_TOPIC = "/sim/joint_truth"
+#: sensor_msgs/JointState: name = joints, position = true harmonic-drive deflection (rad, link
+#: side), effort = applied (saturated) motor torques (N·m, motor side).
+DRIVE_TRUTH_TOPIC = "/sim/drive_truth"
+#: sensor_msgs/JointState: name = joints, effort = τ_c = J_Φᵀ f in module coordinates (N·m).
+CONSTRAINT_TORQUE_TOPIC = "/sim/constraint_torque"
+#: geometry_msgs/Vector3Stamped: x = the scalar constraint force f (N); y = z = 0.
+CONSTRAINT_FORCE_TOPIC = "/sim/constraint_force"
+#: geometry_msgs/WrenchStamped: force.x, force.y = Cartesian force of the environment on the
+#: end effector (N); torque = 0.
+CONTACT_FORCE_TOPIC = "/sim/contact_force"
+#: geometry_msgs/PointStamped: end-effector position (m), z = 0.
+END_EFFECTOR_TOPIC = "/sim/end_effector"
+#: diagnostic_msgs/DiagnosticArray: the bridge's counters.
+STATUS_TOPIC = "/sim/status"
+
+GROUND_TRUTH_TOPICS: tuple[str, ...] = (
+    JOINT_TRUTH_TOPIC, DRIVE_TRUTH_TOPIC, CONSTRAINT_TORQUE_TOPIC, CONSTRAINT_FORCE_TOPIC,
+    CONTACT_FORCE_TOPIC, END_EFFECTOR_TOPIC, STATUS_TOPIC)
+
+NS_PER_S = 1_000_000_000
+
+
+def ensure_local_discovery() -> None:
+    """Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value.
+
+    Call before every ``rclpy.init`` (the middleware reads it when the context starts).
+    """
+    if not os.environ.get(DISCOVERY_RANGE_ENV):
+        os.environ[DISCOVERY_RANGE_ENV] = "LOCALHOST"
+
+
+# ---------------------------------------------------------------------------------------------
+# Topic names
+
+
+def motor_encoder_topic(joint: str) -> str:
+    """``/<joint>/motor_encoder``: motor-side angle and velocity (rad, rad/s, before the gear)."""
+    return f"/{joint}/motor_encoder"
+
+
+def link_encoder_topic(joint: str) -> str:
+    """``/<joint>/link_encoder``: link-side angle and velocity (rad, rad/s)."""
+    return f"/{joint}/link_encoder"
+
+
+def effort_command_topic(joint: str) -> str:
+    """``/<joint>/effort_command``: motor torque command (N·m, motor side) in ``effort[0]``."""
+    return f"/{joint}/effort_command"
+
+
+# ---------------------------------------------------------------------------------------------
+# Stamps (integer nanoseconds)
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Nearest integer nanoseconds of ``seconds`` (s)."""
+    return round(seconds * NS_PER_S)
+
+
+def ns_to_seconds(ns: int) -> float:
+    """Seconds (float) of ``ns`` integer nanoseconds."""
+    return ns / NS_PER_S
+
+
+def ns_to_time(ns: int) -> Time:
+    """builtin_interfaces/Time of ``ns`` (>= 0) integer nanoseconds."""
+    sec, nanosec = divmod(ns, NS_PER_S)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def set_stamp(stamp: Time, ns: int) -> None:
+    """Write ``ns`` integer nanoseconds into an existing Time message (no allocation)."""
+    sec, nanosec = divmod(ns, NS_PER_S)
+    stamp.sec = sec
+    stamp.nanosec = nanosec
+
+
+def time_to_ns(stamp: Time) -> int:
+    """Integer nanoseconds of a builtin_interfaces/Time (exact)."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def stamp_ns(msg: JointState) -> int:
+    """Integer nanoseconds of ``msg.header.stamp``."""
+    s = msg.header.stamp
+    return int(s.sec) * NS_PER_S + int(s.nanosec)
+
+
+# ---------------------------------------------------------------------------------------------
+# JointState
+
+
+def joint_state(ns: int, names: Sequence[str], position: Sequence[float] | None = None,
+                velocity: Sequence[float] | None = None,
+                effort: Sequence[float] | None = None) -> JointState:
+    """A JointState stamped ``ns`` (integer nanoseconds) from Python sequences.
+
+    Parameters
+    ----------
+    ns : int
+        Stamp, integer nanoseconds of simulation time.
+    names : sequence of str
+        Joint names (length n).
+    position, velocity, effort : sequence of float, optional
+        Length n each when given (rad, rad/s, N·m); an omitted field stays empty.
+    """
+    msg = JointState()
+    set_stamp(msg.header.stamp, ns)
+    msg.name = list(names)
+    if position is not None:
+        msg.position = list(position)
+    if velocity is not None:
+        msg.velocity = list(velocity)
+    if effort is not None:
+        msg.effort = list(effort)
+    return msg
+
+
+def encoder_message(ns: int, joint: str, angle: float, velocity: float) -> JointState:
+    """One encoder reading: name = [joint], position = [angle], velocity = [velocity], no effort."""
+    msg = JointState()
+    set_stamp(msg.header.stamp, ns)
+    msg.name = [joint]
+    msg.position = [angle]
+    msg.velocity = [velocity]
+    return msg
+
+
+def effort_message(ns: int, joint: str, motor_torque: float) -> JointState:
+    """A command: name = [joint], effort = [motor_torque] (N·m, motor side), stamp ``ns``."""
+    msg = JointState()
+    set_stamp(msg.header.stamp, ns)
+    msg.name = [joint]
+    msg.effort = [motor_torque]
+    return msg
+
+
+def single_value(values: Sequence[float]) -> float | None:
+    """The one finite value of a length-1 field, or None (empty, longer, NaN or inf)."""
+    if len(values) != 1:
+        return None
+    x = float(values[0])
+    return x if math.isfinite(x) else None

@@ -1,0 +1,364 @@
+"""Running the node graph: the bridge and one joint-module node per module, with a monitor.
+
+:func:`run_graph` starts the bridge and the joint modules either as separate processes (the
+default: true decentralization over DDS, one process per node) or all in this process on one
+executor (``in_process=True``), records the run through a :class:`RunMonitor`, waits until the
+bridge reaches the duration, and stops every process it started — also on Ctrl-C and when a
+child dies. It returns the collected streams and the loop figures.
+
+:func:`ensure_baseline` produces the free-space baseline of eq. 15 by a free-space run of the
+same task (constraint removed, force control off) and caches it in a file keyed by the
+configuration's content and the law's source.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hdforce.baseline import FreeSpaceBaseline
+from hdforce.config import Config
+from hdforce.control_law import ModuleTelemetry
+from hdforce.errors import HdforceError
+from hdforce.evaluation import RunRecord
+from hdforce.nodes.common import NS_PER_S, ensure_local_discovery
+
+
+class RunError(HdforceError):
+    """A run could not be completed (a node failed to start, a child died, no data)."""
+
+
+@dataclass
+class RunOptions:
+    """What to run.
+
+    Attributes
+    ----------
+    config : Config
+    duration : float
+        Simulation seconds.
+    mode : {"lockstep", "realtime"}
+    in_process : bool
+        All nodes in this process on one executor.
+    free_space : bool
+        Constraint removed and force control off (the baseline run).
+    gains_file, baseline_file : Path or None
+    bag_path : Path or None
+        Where to record the run (must not exist); None records nothing.
+    storage : {"mcap", "sqlite3"}
+    progress : bool
+        Draw a progress bar on stderr.
+    startup_timeout : float
+        Wall seconds for every node to come up.
+    """
+
+    config: Config
+    duration: float
+    mode: str = "lockstep"
+    in_process: bool = False
+    free_space: bool = False
+    gains_file: Path | None = None
+    baseline_file: Path | None = None
+    bag_path: Path | None = None
+    storage: str = "mcap"
+    progress: bool = True
+    startup_timeout: float = 60.0
+    log_dir: Path | None = None
+
+
+@dataclass
+class RunResult:
+    """What a run produced."""
+
+    record: RunRecord
+    loop: dict[str, Any]
+    status: dict[str, str] = field(default_factory=dict)
+    bag_path: Path | None = None
+
+
+def child_env() -> dict[str, str]:
+    """The environment of child processes: ours, with discovery kept on this machine."""
+    ensure_local_discovery()
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+class _Progress:
+    def __init__(self, total: float, enabled: bool) -> None:
+        self.total = total
+        self.enabled = enabled and total > 0
+        self.tty = sys.stderr.isatty()
+        self.last = -1.0
+        self.last_wall = 0.0
+
+    def update(self, t: float) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if self.tty:
+            if now - self.last_wall < 0.1:
+                return
+            frac = min(1.0, max(0.0, t / self.total))
+            bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+            sys.stderr.write(f"\r[{bar}] {t:6.2f}/{self.total:g} s")
+            sys.stderr.flush()
+        elif now - self.last_wall >= 5.0:
+            sys.stderr.write(f"  ... {t:6.2f}/{self.total:g} s simulated\n")
+            sys.stderr.flush()
+        else:
+            return
+        self.last_wall = now
+
+    def done(self) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _module_args(opts: RunOptions, joint: str) -> list[str]:
+    args = ["--config", opts.config.path, "--joint", joint]
+    if opts.gains_file is not None:
+        args += ["--gains", str(opts.gains_file)]
+    if opts.baseline_file is not None and not opts.free_space:
+        args += ["--baseline", str(opts.baseline_file)]
+    if opts.free_space:
+        args.append("--free-space")
+    return args
+
+
+def _bridge_args(opts: RunOptions) -> list[str]:
+    args = ["--config", opts.config.path, "--mode", opts.mode, "--duration",
+            repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout))]
+    if opts.free_space:
+        args.append("--free-space")
+    return args
+
+
+def run_graph(opts: RunOptions) -> RunResult:
+    """Run the graph (see the module docstring).
+
+    Raises
+    ------
+    RunError
+        A node failed to start, a child died before the end, or no sample was recorded.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from hdforce.nodes.run_monitor import RunMonitor
+
+    ensure_local_discovery()
+    config = opts.config
+    names = config.joint_names
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    children: list[tuple[str, subprocess.Popen[bytes]]] = []
+    logs: list[Any] = []
+    interrupted = {"flag": False}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        interrupted["flag"] = True
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    monitor = None
+    bridge = None
+    modules: list[Any] = []
+    executor = SingleThreadedExecutor(context=ctx)
+    wall0 = time.monotonic()
+    try:
+        monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx)
+        executor.add_node(monitor)
+        if opts.in_process:
+            from rclpy.lifecycle import TransitionCallbackReturn
+
+            from hdforce.nodes.joint_module import JointModuleNode
+            from hdforce_sim.bridge_node import SimBridgeNode
+
+            for j in names:
+                node = JointModuleNode(
+                    j, config.path, str(opts.gains_file or ""),
+                    str(opts.baseline_file or "") if not opts.free_space else "",
+                    opts.free_space, context=ctx)
+                if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                    raise RunError(f"joint module {j} failed to configure: {node.last_error}")
+                node.trigger_activate()
+                modules.append(node)
+                executor.add_node(node)
+            bridge = SimBridgeNode(config, mode=opts.mode, context=ctx,
+                                   constrained=not opts.free_space, duration=opts.duration,
+                                   startup_timeout=opts.startup_timeout)
+            executor.add_node(bridge)
+            finished: Callable[[], bool] = lambda: bool(bridge.finished)  # noqa: E731
+            processes = 1
+        else:
+            env = child_env()
+            log_dir = opts.log_dir
+            if log_dir is not None:
+                log_dir.mkdir(parents=True, exist_ok=True)
+            for j in names:
+                out = open(log_dir / f"{j}.log", "wb") if log_dir else subprocess.DEVNULL
+                if log_dir:
+                    logs.append(out)
+                children.append((j, subprocess.Popen(
+                    [sys.executable, "-m", "hdforce.nodes.joint_module_main",
+                     *_module_args(opts, j)], env=env, stdout=out, stderr=subprocess.STDOUT)))
+            out = open(log_dir / "sim_bridge.log", "wb") if log_dir else subprocess.DEVNULL
+            if log_dir:
+                logs.append(out)
+            bridge_proc = subprocess.Popen(
+                [sys.executable, "-m", "hdforce_sim.bridge_main", *_bridge_args(opts)],
+                env=env, stdout=out, stderr=subprocess.STDOUT)
+            children.append(("sim_bridge", bridge_proc))
+            finished = lambda: bridge_proc.poll() is not None  # noqa: E731
+            processes = len(children)
+        progress = _Progress(opts.duration, opts.progress)
+        while not finished():
+            if interrupted["flag"]:
+                raise RunError("interrupted")
+            for name, proc in children:
+                if name != "sim_bridge" and proc.poll() is not None:
+                    raise RunError(f"{name} exited with status {proc.returncode} before the "
+                                   f"end of the run" + (f" (see {opts.log_dir / name}.log)"
+                                                        if opts.log_dir else ""))
+            executor.spin_once(timeout_sec=0.05)
+            progress.update(max(0, monitor.last_clock_ns) / NS_PER_S)
+        # Drain what is still in flight.
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.02)
+        progress.done()
+        if not opts.in_process:
+            rc = children[-1][1].returncode
+            if rc != 0:
+                raise RunError(f"sim_bridge exited with status {rc}" + (
+                    f" (see {opts.log_dir / 'sim_bridge.log'})" if opts.log_dir else ""))
+        record = monitor.record()
+        if record.time.size == 0:
+            raise RunError("no sample was recorded (did the bridge start?)")
+        status = dict(monitor.status)
+        if bridge is not None:
+            status.update({k: str(v) for k, v in bridge.counters.items()})
+            status["safe_state"] = ",".join(bridge.safe_state)
+        span = monitor.wall_span
+        sim_span = float(record.time[-1] - record.time[0])
+        missed = sum(_int(status.get(k)) for k in ("timeouts", "missing", "late"))
+        loop = {
+            "mode": opts.mode,
+            "processes": processes,
+            "cycles": int(record.time.size),
+            "real_time_factor": sim_span / span if span and span > 0 else math.nan,
+            "missed_commands": missed,
+            "wall_time_s": time.monotonic() - wall0,
+            "bridge_counters": status,
+        }
+        return RunResult(record=record, loop=loop, status=status,
+                         bag_path=opts.bag_path)
+    finally:
+        for _, proc in children:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        for _, proc in children:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for f in logs:
+            f.close()
+        if monitor is not None:
+            monitor.close()
+        for node in [*modules, bridge, monitor]:
+            if node is not None:
+                node.destroy_node()
+        executor.shutdown()
+        if ctx.ok():
+            rclpy.shutdown(context=ctx)
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+
+
+def _int(value: str | None) -> int:
+    try:
+        return int(value) if value is not None else 0
+    except ValueError:
+        return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Free-space baseline (eq. 15)
+
+_LAW_SOURCES = ("control_law.py", "estimator.py", "rbf.py", "reference.py", "lmi.py",
+                "dynamics.py", "harmonic_drive.py", "kinematics.py")
+
+
+def cache_dir() -> Path:
+    """``$HDFORCE_CACHE_DIR`` or ``~/.cache/hdforce``."""
+    env = os.environ.get("HDFORCE_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "hdforce"
+
+
+def baseline_key(config: Config, duration: float) -> str:
+    """Key of the free-space baseline: everything that shapes the free-space motion."""
+    h = hashlib.sha256()
+    h.update(config.fingerprint("plant", "nominal", "task", "initial_state", "simulation",
+                                "controller").encode())
+    h.update(repr(float(duration)).encode())
+    core = Path(__file__).resolve().parent.parent
+    for name in _LAW_SOURCES:
+        p = core / name
+        if p.exists():
+            h.update(p.read_bytes())
+    return h.hexdigest()[:20]
+
+
+def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpaceBaseline:
+    """τ_free per joint over time from a free-space run's telemetry (the modules' own τ̂)."""
+    ok = np.all(np.isfinite(record.tau_hat), axis=1)
+    if not np.any(ok):
+        raise RunError("the free-space run produced no torque estimates")
+    return FreeSpaceBaseline.from_samples(record.time[ok], record.tau_hat[ok],
+                                          list(config.joint_names), key)
+
+
+def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None = None,
+                    in_process: bool = False, force: bool = False, progress: bool = True,
+                    log: Callable[[str], None] = print) -> Path:
+    """The cached free-space baseline for ``config`` and ``duration``; run it when missing.
+
+    The free-space run is always lockstep (deterministic), with the constraint removed and
+    force control off.
+    """
+    key = baseline_key(config, duration)
+    path = cache_dir() / "baselines" / f"{config.name}-{key}.npz"
+    if path.exists() and not force:
+        return path
+    log(f"free-space baseline: running {config.name} in free space for {duration:g} s "
+        f"(cached in {path})")
+    result = run_graph(RunOptions(config=config, duration=duration, mode="lockstep",
+                                  in_process=in_process, free_space=True,
+                                  gains_file=gains_file, progress=progress))
+    baseline = baseline_from_record(config, result.record, key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
+    baseline.save(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+TELEMETRY_FIELDS = ModuleTelemetry.field_names()

@@ -1,0 +1,312 @@
+"""The joint-module node: one module's local law on its own two encoder topics.
+
+``JointModuleNode`` is a lifecycle node (rclpy.lifecycle) and a thin adapter around
+:class:`hdforce.control_law.JointModuleLaw`:
+
+* **configure** loads the configuration, the module's gains (``gains_file`` or a fresh synthesis)
+  and, for a constrained run, the free-space baseline; it creates the subscriptions to
+  ``/<joint>/motor_encoder`` and ``/<joint>/link_encoder`` (and nothing else of the robot), the
+  command publisher ``/<joint>/effort_command`` and the telemetry publisher ``/<joint>/telemetry``.
+* **activate** resets the law's state; from then on every complete sample is answered.
+* **deactivate** stops commanding (samples are ignored; the bridge's timeout puts the module into
+  its safe state).
+
+Pairing and rejection: the two encoder messages of one sample carry the same stamp (integer
+nanoseconds). When both halves of stamp ``k`` are in, the law runs once and the command is
+published with stamp ``k``. A repeated stamp (the bridge re-sends a sample while it waits) is
+answered with the same command, without running the law again. A sample with a NaN/inf value, a
+stamp older than the last one answered ("stamp going backwards"), or a half whose partner never
+came (the other topic moved on to a newer stamp) is rejected and counted; for a rejected
+non-finite sample the node answers with its *last* motor torque (its last safe state) and says
+so in its log, and the law's state is not touched.
+
+Telemetry (``/<joint>/telemetry``, sensor_msgs/JointState): ``name`` lists the fields of
+:class:`hdforce.control_law.ModuleTelemetry` and ``position`` holds their values, stamped with
+the sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rclpy.lifecycle import Node as LifecycleNode
+from rclpy.lifecycle import State, TransitionCallbackReturn
+from sensor_msgs.msg import JointState
+
+from hdforce.baseline import FreeSpaceBaseline
+from hdforce.config import Config, load_config
+from hdforce.control_law import JointModuleLaw, ModuleCommand, ModuleSample, ModuleTelemetry
+from hdforce.errors import HdforceError
+from hdforce.gains import gains_for, load_gains
+from hdforce.nodes.common import (
+    CONTROL_QOS,
+    NS_PER_S,
+    effort_command_topic,
+    effort_message,
+    link_encoder_topic,
+    motor_encoder_topic,
+    set_stamp,
+    stamp_ns,
+)
+
+
+def telemetry_topic(joint: str) -> str:
+    """``/<joint>/telemetry``: the module's estimates, reference, errors and RBF outputs."""
+    return f"/{joint}/telemetry"
+
+
+@dataclass
+class RejectCounters:
+    """Samples the node refused, per reason."""
+
+    non_finite: int = 0
+    backwards: int = 0
+    missing_partner: int = 0
+    wrong_joint: int = 0
+    repeated: int = 0
+
+    def total(self) -> int:
+        return self.non_finite + self.backwards + self.missing_partner + self.wrong_joint
+
+
+class JointModuleNode(LifecycleNode):  # type: ignore[misc]
+    """Lifecycle node of one joint module (see the module docstring).
+
+    Parameters
+    ----------
+    joint : str
+        The module's name (also the default node name ``<joint>_module``).
+    config_path : str
+        Configuration file.
+    gains_file, baseline_file : str
+        Optional paths ('' for none).
+    free_space : bool
+        Run without force control (the free-space run that records the baseline).
+    context : rclpy Context, optional
+    parameter_overrides : list, optional
+        Passed to the node (tests).
+    """
+
+    def __init__(self, joint: str = "", config_path: str = "", gains_file: str = "",
+                 baseline_file: str = "", free_space: bool = False, *,
+                 node_name: str | None = None, context: Any = None, **kwargs: Any) -> None:
+        super().__init__(node_name or (f"{joint}_module" if joint else "joint_module"),
+                         context=context, **kwargs)
+        self.declare_parameter("joint", joint, ParameterDescriptor(
+            description="Name of this module (its topics live under /<joint>/)",
+            read_only=True))
+        self.declare_parameter("config", config_path, ParameterDescriptor(
+            description="Path of the hdforce configuration YAML", read_only=True))
+        self.declare_parameter("gains_file", gains_file, ParameterDescriptor(
+            description="Gains YAML from `hdforce gains`; empty: synthesize at configure"))
+        self.declare_parameter("baseline_file", baseline_file, ParameterDescriptor(
+            description="Free-space baseline (.npz) of eq. 15; required when constrained"))
+        self.declare_parameter("free_space", free_space, ParameterDescriptor(
+            description="No force control (the free-space run that records the baseline)"))
+        self.declare_parameter("telemetry_decimation", 1, ParameterDescriptor(
+            description="Publish telemetry every N samples (0: never)",
+            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
+        self.config: Config | None = None
+        self.law: JointModuleLaw | None = None
+        self.joint = joint
+        self.counters = RejectCounters()
+        self.answered = 0
+        self._period = 0.001
+        self._motor: tuple[int, float, float] | None = None
+        self._link: tuple[int, float, float] | None = None
+        self._last_ns = -1
+        self._last_cmd_msg: JointState | None = None
+        self._last_torque = 0.0
+        self._tele_msg: JointState | None = None
+        self._tele_every = 1
+        self._active = False
+        self._subs: list[Any] = []
+        self._cmd_pub: Any = None
+        self._tele_pub: Any = None
+        self.last_error = ""
+
+    # ------------------------------------------------------------------------- lifecycle
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except (HdforceError, KeyError, ValueError, OSError) as exc:
+            self.last_error = str(exc).strip("'\"")
+            self.get_logger().error(f"configure failed: {self.last_error}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        joint = str(self.get_parameter("joint").value)
+        path = str(self.get_parameter("config").value)
+        if not joint:
+            raise ValueError("parameter 'joint' is empty")
+        if not path:
+            raise ValueError("parameter 'config' is empty")
+        config = load_config(path)
+        if joint not in config.joint_names:
+            raise ValueError(f"{path}: unknown joint {joint!r}; known: "
+                             f"{', '.join(config.joint_names)}")
+        gains_path = str(self.get_parameter("gains_file").value)
+        gains = load_gains(gains_path, config) if gains_path else gains_for(config)
+        free_space = bool(self.get_parameter("free_space").value)
+        baseline = None
+        if config.constraint.active and not free_space:
+            bpath = str(self.get_parameter("baseline_file").value)
+            if not bpath:
+                raise ValueError("a constrained run needs parameter 'baseline_file' (the "
+                                 "free-space baseline of eq. 15; `hdforce calibrate` makes it)")
+            baseline = FreeSpaceBaseline.load(Path(bpath))
+            baseline.check(config.joint_names)
+        self.config = config
+        self.joint = joint
+        self.law = JointModuleLaw(config, joint, gains, baseline)
+        self._period = config.simulation.control_period
+        self._tele_every = int(self.get_parameter("telemetry_decimation").value)
+        self._subs = [
+            self.create_subscription(JointState, motor_encoder_topic(joint), self._on_motor,
+                                     CONTROL_QOS),
+            self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
+                                     CONTROL_QOS),
+        ]
+        self._cmd_pub = self.create_lifecycle_publisher(
+            JointState, effort_command_topic(joint), CONTROL_QOS)
+        self._tele_pub = self.create_lifecycle_publisher(
+            JointState, telemetry_topic(joint), CONTROL_QOS)
+        tele = JointState()
+        tele.name = list(ModuleTelemetry.field_names())
+        self._tele_msg = tele
+        self.get_logger().info(
+            f"configured {joint}: law {config.controller.law}, gamma {gains.gamma:.3f}, "
+            f"force control {'on' if self.law.force_control else 'off'}")
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        if self.law is not None:
+            self.law.reset()
+        self._motor = self._link = None
+        self._last_ns = -1
+        self._last_cmd_msg = None
+        self._last_torque = 0.0
+        self._active = True
+        return super().on_activate(state)  # type: ignore[no-any-return]
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        self._active = False
+        self.get_logger().info(self.summary())
+        return super().on_deactivate(state)  # type: ignore[no-any-return]
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if self._cmd_pub is not None:
+            self.destroy_publisher(self._cmd_pub)
+        if self._tele_pub is not None:
+            self.destroy_publisher(self._tele_pub)
+        self._cmd_pub = self._tele_pub = None
+        self.law = None
+        self.config = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        self._active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def summary(self) -> str:
+        c = self.counters
+        return (f"{self.joint}: answered {self.answered} samples; rejected non-finite "
+                f"{c.non_finite}, backwards {c.backwards}, missing partner "
+                f"{c.missing_partner}, wrong joint {c.wrong_joint}; repeated {c.repeated}")
+
+    # ------------------------------------------------------------------------- samples
+
+    def _read(self, msg: JointState) -> tuple[int, float, float] | None:
+        if len(msg.name) != 1 or msg.name[0] != self.joint:
+            self.counters.wrong_joint += 1
+            self.get_logger().warning(
+                f"rejected encoder message for joint {list(msg.name)} on {self.joint}'s topic",
+                throttle_duration_sec=1.0)
+            return None
+        pos = msg.position[0] if len(msg.position) == 1 else math.nan
+        vel = msg.velocity[0] if len(msg.velocity) == 1 else math.nan
+        return stamp_ns(msg), float(pos), float(vel)
+
+    def _on_motor(self, msg: JointState) -> None:
+        if not self._active:
+            return
+        half = self._read(msg)
+        if half is None:
+            return
+        if self._motor is not None and self._link is not None and \
+                self._motor[0] != self._link[0] and half[0] > self._motor[0] > self._link[0]:
+            self._missing()
+        self._motor = half
+        self._try_pair()
+
+    def _on_link(self, msg: JointState) -> None:
+        if not self._active:
+            return
+        half = self._read(msg)
+        if half is None:
+            return
+        if self._motor is not None and self._link is not None and \
+                self._motor[0] != self._link[0] and half[0] > self._link[0] > self._motor[0]:
+            self._missing()
+        self._link = half
+        self._try_pair()
+
+    def _missing(self) -> None:
+        self.counters.missing_partner += 1
+        self.get_logger().warning(f"{self.joint}: a sample lost its partner encoder message",
+                                  throttle_duration_sec=1.0)
+
+    def _try_pair(self) -> None:
+        m, lk = self._motor, self._link
+        if m is None or lk is None or m[0] != lk[0]:
+            return
+        ns = m[0]
+        if ns == self._last_ns:
+            # The bridge re-sent the sample it waits on: same answer, no second law step.
+            self.counters.repeated += 1
+            if self._last_cmd_msg is not None:
+                self._cmd_pub.publish(self._last_cmd_msg)
+            return
+        if ns < self._last_ns:
+            self.counters.backwards += 1
+            self.get_logger().warning(
+                f"{self.joint}: rejected a sample stamped {ns} ns, older than {self._last_ns} ns",
+                throttle_duration_sec=1.0)
+            return
+        sample = ModuleSample(stamp=ns / NS_PER_S, motor_angle=m[1], motor_velocity=m[2],
+                              link_angle=lk[1], link_velocity=lk[2])
+        self._last_ns = ns
+        if not sample.is_finite():
+            self.counters.non_finite += 1
+            self.get_logger().warning(
+                f"{self.joint}: rejected a non-finite sample at {ns} ns; holding the last "
+                f"motor torque {self._last_torque:.6g} N·m", throttle_duration_sec=1.0)
+            self._publish_command(ns, self._last_torque)
+            return
+        assert self.law is not None
+        cmd = self.law.update(sample, self._period)
+        self._publish_command(ns, cmd.motor_torque)
+        self._last_torque = cmd.motor_torque
+        self.answered += 1
+        if self._tele_every and self.answered % self._tele_every == 0:
+            self._publish_telemetry(ns, cmd)
+
+    def _publish_command(self, ns: int, torque: float) -> None:
+        msg = effort_message(ns, self.joint, torque)
+        self._last_cmd_msg = msg
+        self._cmd_pub.publish(msg)
+
+    def _publish_telemetry(self, ns: int, cmd: ModuleCommand) -> None:
+        tele = self._tele_msg
+        assert tele is not None
+        set_stamp(tele.header.stamp, ns)
+        tele.position = cmd.telemetry.values()
+        self._tele_pub.publish(tele)

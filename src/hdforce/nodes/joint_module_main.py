@@ -1,0 +1,77 @@
+"""``hdforce-joint-module``: run one joint module's lifecycle node in its own process.
+
+    hdforce-joint-module --config CONFIG --joint joint1 [--gains G.yaml] [--baseline B.npz]
+                         [--free-space] [--no-autostart] [--ros-args ...]
+
+By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
+for a lifecycle manager. ``--ros-args --params-file P.yaml`` works as usual (parameters: joint,
+config, gains_file, baseline_file, free_space, telemetry_decimation). Exits 0 on SIGINT/SIGTERM,
+2 with one line when the configuration, gains or baseline are bad.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from types import FrameType
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.signals import SignalHandlerOptions
+
+    from hdforce.nodes.common import ensure_local_discovery
+    from hdforce.nodes.joint_module import JointModuleNode
+
+    args_in = sys.argv[1:] if argv is None else argv
+    ros_args: list[str] = []
+    if "--ros-args" in args_in:
+        k = args_in.index("--ros-args")
+        args_in, ros_args = args_in[:k], args_in[k:]
+    parser = argparse.ArgumentParser(prog="hdforce-joint-module", description=__doc__.split(
+        "\n")[0])
+    parser.add_argument("--config", default="", help="configuration YAML")
+    parser.add_argument("--joint", default="", help="module name, e.g. joint1")
+    parser.add_argument("--gains", default="", help="gains YAML (default: synthesize)")
+    parser.add_argument("--baseline", default="", help="free-space baseline .npz")
+    parser.add_argument("--free-space", action="store_true",
+                        help="no force control (records the baseline)")
+    parser.add_argument("--no-autostart", action="store_true",
+                        help="do not configure and activate")
+    args = parser.parse_args(args_in)
+
+    ensure_local_discovery()
+    rclpy.init(args=["hdforce-joint-module", *ros_args],
+               signal_handler_options=SignalHandlerOptions.NO)
+    stop = {"flag": False}
+
+    def _stop(signum: int, frame: FrameType | None) -> None:
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    node = JointModuleNode(args.joint, args.config, args.gains, args.baseline, args.free_space)
+    code = 0
+    try:
+        if not args.no_autostart:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                print(f"hdforce-joint-module: {node.last_error}", file=sys.stderr)
+                return 2
+            node.trigger_activate()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop["flag"] and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        node.get_logger().info(node.summary())
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

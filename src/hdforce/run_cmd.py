@@ -1,0 +1,152 @@
+"""``hdforce run`` and ``hdforce calibrate``: the paper's section 5 as a distributed ROS 2 run.
+
+    hdforce run --config CONFIG --duration S --out DIR [--mode lockstep|realtime] [--in-process]
+                [--window T0 T1] [--no-bag] [--storage mcap|sqlite3]
+    hdforce calibrate --config CONFIG [--duration S] [--force]
+
+``run`` synthesizes (or loads) the gains, makes sure the free-space baseline of eq. 15 exists
+(``calibrate`` makes it; it is cached by configuration content), starts the bridge and one process
+per joint module (or everything in this process with ``--in-process``), records the run to
+``DIR/bag``, and writes ``DIR/metrics.json``, the figures ``DIR/*.png`` and a summary table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from hdforce.config import Config, load_config
+from hdforce.errors import HdforceError
+
+
+def _fmt(x: float, scale: float = 1.0, digits: int = 4) -> str:
+    return "nan" if not math.isfinite(x) else f"{x * scale:.{digits}g}"
+
+
+def summary_table(metrics: dict[str, Any]) -> str:
+    """A plain-text table of the main figures of a run."""
+    lines = [f"{metrics['config']} ({metrics['law']}), window "
+             f"[{metrics['window_s'][0]:g}, {metrics['window_s'][1]:g}] s, "
+             f"{metrics['loop']['mode']}, {metrics['loop']['processes']} process(es)"]
+    f = metrics["force_error_n"]
+    lines.append(f"  force error            max {_fmt(f['max'])} N   rms {_fmt(f['rms'])} N")
+    for j, s in metrics["position_error_rad"].items():
+        lines.append(f"  {j:<8} position error max {_fmt(s['max'], 1e3)} mrad   rms "
+                     f"{_fmt(s['rms'], 1e3)} mrad")
+    for j, s in metrics["torque_estimate_error_nm"].items():
+        lines.append(f"  {j:<8} torque est. err max {_fmt(s['max'])} N·m   rms "
+                     f"{_fmt(s['rms'])} N·m ({_fmt(s['rms_percent_of_peak'], 1, 3)} % of peak "
+                     f"{_fmt(s['peak_true_torque'], 1, 4)} N·m)")
+    lp = metrics["loop"]
+    lines.append(f"  loop: {lp['cycles']} cycles, real-time factor "
+                 f"{_fmt(lp['real_time_factor'], 1, 3)}, missed commands "
+                 f"{lp['missed_commands']}")
+    return "\n".join(lines)
+
+
+def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lockstep",
+                in_process: bool = False, window: tuple[float, float] | None = None,
+                bag: bool = True, storage: str = "mcap", progress: bool = True,
+                log: Any = print) -> dict[str, Any]:
+    """Run the task once and write metrics, figures and the bag into ``out``; the metrics."""
+    from hdforce.evaluation import compute_metrics, plot_run
+    from hdforce.gains import gains_for, save_gains
+    from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
+
+    out.mkdir(parents=True, exist_ok=True)
+    gains = gains_for(config)
+    gains_path = out / "gains.yaml"
+    save_gains(gains, gains_path)
+    log(f"gains: gamma {gains.gamma:.4g}, independent H-inf norm {gains.hinf_norm:.4g} "
+        f"({gains_path})")
+    baseline = None
+    if config.constraint.active:
+        baseline = ensure_baseline(config, duration, gains_file=gains_path,
+                                   in_process=in_process, progress=progress, log=log)
+    bag_path = out / "bag" if bag else None
+    if bag_path is not None and bag_path.exists():
+        shutil.rmtree(bag_path)
+    log(f"run: {config.name}, {duration:g} s, {mode}, "
+        f"{'in one process' if in_process else 'one process per node'}")
+    result = run_graph(RunOptions(config=config, duration=duration, mode=mode,
+                                  in_process=in_process, gains_file=gains_path,
+                                  baseline_file=baseline, bag_path=bag_path, storage=storage,
+                                  progress=progress, log_dir=out / "logs"))
+    t1 = float(result.record.time[-1])
+    win = window if window is not None else (min(5.0, t1), t1)
+    metrics = compute_metrics(config, result.record, win, result.loop)
+    metrics["duration_s"] = duration
+    metrics["baseline_file"] = str(baseline) if baseline else None
+    metrics["bag"] = str(bag_path) if bag_path else None
+    metrics["figures"] = [str(p) for p in plot_run(config, result.record, out)]
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
+    return metrics
+
+
+class _RunCommand:
+    def add_parser(self, subparsers: Any) -> None:
+        p = subparsers.add_parser("run", help="run the task on the distributed node graph",
+                                  description=__doc__.split("\n\n")[0])
+        p.add_argument("--config", required=True)
+        p.add_argument("--duration", type=float, default=20.0, help="simulation seconds")
+        p.add_argument("--out", required=True, help="output directory")
+        p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        p.add_argument("--in-process", action="store_true",
+                       help="all nodes in this process on one executor")
+        p.add_argument("--window", type=float, nargs=2, metavar=("T0", "T1"),
+                       help="evaluation window (s); default [5, duration]")
+        p.add_argument("--no-bag", action="store_true", help="do not record a bag")
+        p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def run(self, args: argparse.Namespace) -> int:
+        if not args.duration > 0:
+            raise HdforceError(f"--duration must be > 0, got {args.duration}")
+        config = load_config(args.config)
+        out = Path(args.out)
+        metrics = execute_run(config, args.duration, out, mode=args.mode,
+                              in_process=args.in_process,
+                              window=tuple(args.window) if args.window else None,
+                              bag=not args.no_bag, storage=args.storage,
+                              progress=not args.quiet)
+        print(summary_table(metrics))
+        print(f"metrics: {out / 'metrics.json'}")
+        print(f"figures: {', '.join(metrics['figures'])}")
+        if metrics.get("bag"):
+            print(f"bag: {metrics['bag']}")
+        sys.stdout.flush()
+        return 0
+
+
+class _CalibrateCommand:
+    def add_parser(self, subparsers: Any) -> None:
+        p = subparsers.add_parser(
+            "calibrate", help="record the free-space baseline of eq. 15 (cached)",
+            description="Run the task in free space and cache the modules' torque estimates "
+                        "as the baseline tau_free of eq. 15.")
+        p.add_argument("--config", required=True)
+        p.add_argument("--duration", type=float, default=20.0)
+        p.add_argument("--force", action="store_true", help="re-run even when cached")
+        p.add_argument("--in-process", action="store_true")
+
+    def run(self, args: argparse.Namespace) -> int:
+        from hdforce.gains import gains_for, save_gains
+        from hdforce.nodes.graph import cache_dir, ensure_baseline
+
+        config = load_config(args.config)
+        gains_path = cache_dir() / "gains" / f"{config.name}-{config.fingerprint()}.yaml"
+        gains_path.parent.mkdir(parents=True, exist_ok=True)
+        save_gains(gains_for(config), gains_path)
+        path = ensure_baseline(config, args.duration, gains_file=gains_path,
+                               in_process=args.in_process, force=args.force)
+        print(f"baseline: {path}")
+        return 0
+
+
+RUN = _RunCommand()
+CALIBRATE = _CalibrateCommand()

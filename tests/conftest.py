@@ -1,0 +1,88 @@
+"""Shared test setup: an isolated ROS 2 domain, private rclpy contexts, executor helpers.
+
+Before anything imports rclpy, this sets
+
+* ``ROS_DOMAIN_ID`` to a test-unique value derived from the pid (1..200), unless
+  ``HDFORCE_TEST_DOMAIN_ID`` is set (then that value is used), so that concurrent test runs on
+  the machine never see each other's topics;
+* ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value (DESIGN §4).
+
+Subprocesses started by tests inherit both through :func:`ros_env`.
+
+Executors: DESIGN §4 found ``EventsExecutor.spin()`` broken and ``MultiThreadedExecutor``
+stalling in this build, so the helpers spin a ``SingleThreadedExecutor`` with ``spin_once``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import pytest
+
+_domain = os.environ.get("HDFORCE_TEST_DOMAIN_ID")
+os.environ["ROS_DOMAIN_ID"] = _domain if _domain else str(1 + os.getpid() % 200)
+if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+
+def ros_env() -> dict[str, str]:
+    """A copy of the environment with this test run's ROS domain and discovery range."""
+    return dict(os.environ)
+
+
+@pytest.fixture
+def ros_context() -> Iterator[Any]:
+    """A private, initialized rclpy Context; shut down after the test.
+
+    Nodes created on it must be destroyed by the test (or by :func:`spin_until` users) before
+    the fixture shuts the context down; leftover nodes are destroyed with the context.
+    """
+    import rclpy
+    from rclpy.context import Context
+
+    from hdforce.nodes.common import ensure_local_discovery
+
+    ensure_local_discovery()
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        if ctx.ok():
+            rclpy.shutdown(context=ctx)
+
+
+def make_executor(ctx: Any, nodes: Sequence[Any]) -> Any:
+    """A SingleThreadedExecutor bound to ``ctx`` with ``nodes`` added."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=ctx)
+    for node in nodes:
+        ex.add_node(node)
+    return ex
+
+
+def spin_until(executor: Any, done: Callable[[], bool], timeout: float,
+               step: float = 0.01) -> bool:
+    """Spin ``executor`` with ``spin_once`` until ``done()`` or ``timeout`` wall seconds.
+
+    Returns
+    -------
+    bool
+        ``done()`` at the end (False on timeout).
+    """
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        executor.spin_once(timeout_sec=step)
+    return True
+
+
+@pytest.fixture
+def spin() -> Callable[..., bool]:
+    """The :func:`spin_until` helper, as a fixture."""
+    return spin_until

@@ -1,0 +1,135 @@
+"""FreeSpaceBaseline: interpolation, clamping, save/load and validation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hdforce.baseline import BaselineError, FreeSpaceBaseline
+from hdforce.errors import HdforceError
+
+NAMES = ("joint1", "joint2")
+
+
+def sample_baseline() -> FreeSpaceBaseline:
+    t = np.array([0.0, 0.001, 0.003, 0.01, 0.5])
+    tau = np.column_stack([np.sin(50 * t), 2.0 + np.cos(7 * t)])
+    return FreeSpaceBaseline.from_samples(t, tau, NAMES, "abc123")
+
+
+def test_interpolation_matches_np_interp_and_clamps() -> None:
+    b = sample_baseline()
+    ts = np.concatenate([np.linspace(-1.0, 1.0, 301), b.time])
+    for j in range(2):
+        ref = np.interp(ts, b.time, b.torque[:, j])  # independent: clamps at the ends
+        got = np.array([b.at(j, float(t)) for t in ts])
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-15)
+    assert b.at(0, -5.0) == b.torque[0, 0]
+    assert b.at(1, 99.0) == b.torque[-1, 1]
+    np.testing.assert_allclose(b.at_all(0.002), [b.at(0, 0.002), b.at(1, 0.002)], atol=0)
+    assert b.at_all(0.002).shape == (2,)
+    with pytest.raises(ValueError):
+        b.at(0, float("nan"))
+
+
+def test_single_sample_is_constant() -> None:
+    b = FreeSpaceBaseline.from_samples([1.0], [[4.0]], ("j",), "")
+    assert b.at(0, -3.0) == 4.0 and b.at(0, 7.0) == 4.0
+
+
+def test_arrays_are_private_copies() -> None:
+    t = np.array([0.0, 1.0])
+    tau = np.array([[1.0], [2.0]])
+    b = FreeSpaceBaseline.from_samples(t, tau, ("j",), "x")
+    t[1] = 5.0
+    tau[0, 0] = 9.0
+    assert b.time[1] == 1.0 and b.at(0, 0.0) == 1.0
+    with pytest.raises(ValueError):
+        b.torque[0, 0] = 3.0
+
+
+def test_save_load_roundtrip(tmp_path: Path) -> None:
+    b = sample_baseline()
+    path = tmp_path / "free.npz"
+    b.save(path)
+    c = FreeSpaceBaseline.load(path)
+    assert np.array_equal(c.time, b.time) and np.array_equal(c.torque, b.torque)
+    assert c.names == NAMES and c.fingerprint == "abc123" and c.source == str(path)
+    assert c.index("joint2") == 1
+    c.check(NAMES, "abc123")
+
+
+@pytest.mark.parametrize(
+    ("times", "torques", "names", "needle"),
+    [
+        ([0.0, 1.0, 1.0], [[0.0]] * 3, ("j",), "strictly increasing"),
+        ([0.0, 2.0, 1.0], [[0.0]] * 3, ("j",), "strictly increasing"),
+        ([0.0, np.nan], [[0.0]] * 2, ("j",), "time holds non-finite"),
+        ([0.0, 1.0], [[0.0], [np.inf]], ("j",), "non-finite value (sample 1, column 0)"),
+        ([0.0, 1.0], [0.0, 1.0], ("j",), "torque must have shape (2, n)"),
+        ([[0.0, 1.0]], [[0.0], [1.0]], ("j",), "time must have shape (k,)"),
+        ([], np.zeros((0, 1)), ("j",), "time must have shape (k,)"),
+        ([0.0, 1.0], [[0.0, 1.0], [1.0, 2.0]], ("j",), "1 names for 2 torque columns"),
+        ([0.0, 1.0], [[0.0, 1.0], [1.0, 2.0]], ("j", "j"), "duplicate joint names"),
+        ([0.0, 1.0], [[0.0], [1.0]], ("",), "non-empty strings"),
+    ],
+)
+def test_validation_in_memory(times: object, torques: object, names: tuple[str, ...],
+                              needle: str) -> None:
+    with pytest.raises(BaselineError) as info:
+        FreeSpaceBaseline.from_samples(times, torques, names, "fp")  # type: ignore[arg-type,unused-ignore]
+    msg = str(info.value)
+    assert needle in msg and "\n" not in msg and msg.startswith("<memory>:")
+    assert isinstance(info.value, HdforceError)
+
+
+def write_npz(path: Path, **arrays: object) -> None:
+    np.savez(path, **arrays)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("arrays", "needle"),
+    [
+        ({"time": [0.0, 1.0], "torque": [[0.0], [1.0]], "names": np.array(["j"])},
+         "missing array 'fingerprint'"),
+        ({"time": [1.0, 0.0], "torque": [[0.0], [1.0]], "names": np.array(["j"]),
+          "fingerprint": np.array("f")}, "strictly increasing"),
+        ({"time": [0.0, 1.0], "torque": [[0.0], [np.nan]], "names": np.array(["j"]),
+          "fingerprint": np.array("f")}, "non-finite"),
+        ({"time": [0.0, 1.0], "torque": [[0.0], [1.0]], "names": np.array(["a", "b"]),
+          "fingerprint": np.array("f")}, "2 names for 1 torque columns"),
+        ({"time": [0.0, 1.0], "torque": [[0.0], [1.0]], "names": np.array([1.0]),
+          "fingerprint": np.array("f")}, "names must be a 1-d array of strings"),
+        ({"time": np.array(["a", "b"]), "torque": [[0.0], [1.0]], "names": np.array(["j"]),
+          "fingerprint": np.array("f")}, "time must be real numbers"),
+    ],
+)
+def test_validation_on_load(tmp_path: Path, arrays: dict[str, object], needle: str) -> None:
+    path = tmp_path / "bad.npz"
+    write_npz(path, **arrays)
+    with pytest.raises(BaselineError) as info:
+        FreeSpaceBaseline.load(path)
+    msg = str(info.value)
+    assert needle in msg and str(path) in msg and "\n" not in msg
+
+
+def test_load_missing_and_garbage(tmp_path: Path) -> None:
+    with pytest.raises(BaselineError, match="no such file"):
+        FreeSpaceBaseline.load(tmp_path / "nope.npz")
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"this is not a zip file at all")
+    with pytest.raises(BaselineError, match=r"not a readable \.npz") as info:
+        FreeSpaceBaseline.load(garbage)
+    assert str(garbage) in str(info.value)
+
+
+def test_check_refuses_other_joints_or_stale_fingerprint() -> None:
+    b = sample_baseline()
+    with pytest.raises(BaselineError, match="recorded for joints"):
+        b.check(("joint1",))
+    with pytest.raises(BaselineError, match="stale"):
+        b.check(NAMES, "other")
+    with pytest.raises(BaselineError, match="no joint 'joint3'"):
+        b.index("joint3")

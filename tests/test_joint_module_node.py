@@ -1,0 +1,190 @@
+"""Tier 2: the joint-module lifecycle node in-process, with a private rclpy Context.
+
+A fake bridge (publishers on the module's encoder topics, a subscription to its command topic)
+drives the node; every rejection case is checked, and the node's graph footprint is its own two
+encoder topics.
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hdforce.baseline import FreeSpaceBaseline
+from hdforce.config import load_config
+
+CONFIG = "config/config_a.yaml"
+
+
+@pytest.fixture
+def baseline_file(tmp_path: Path) -> Path:
+    cfg = load_config(CONFIG)
+    t = np.linspace(0.0, 30.0, 31)
+    b = FreeSpaceBaseline.from_samples(t, np.zeros((31, 2)), list(cfg.joint_names), "test")
+    path = tmp_path / "baseline.npz"
+    b.save(path)
+    return path
+
+
+class FakeBridge:
+    """Publishes encoder pairs of one joint and collects the commands."""
+
+    def __init__(self, ctx: Any, joint: str) -> None:
+        from rclpy.node import Node
+        from sensor_msgs.msg import JointState
+
+        from hdforce.nodes import common
+
+        self.node = Node("fake_bridge", context=ctx)
+        self.joint = joint
+        self.motor = self.node.create_publisher(JointState, common.motor_encoder_topic(joint),
+                                                common.CONTROL_QOS)
+        self.link = self.node.create_publisher(JointState, common.link_encoder_topic(joint),
+                                               common.CONTROL_QOS)
+        self.commands: list[tuple[int, float]] = []
+        self.node.create_subscription(JointState, common.effort_command_topic(joint),
+                                      self._on_cmd, common.CONTROL_QOS)
+
+    def _on_cmd(self, msg: Any) -> None:
+        from hdforce.nodes import common
+
+        self.commands.append((common.stamp_ns(msg), float(msg.effort[0])))
+
+    def send(self, ns: int, motor: float, link: float, *, motor_vel: float = 0.0,
+             link_vel: float = 0.0, name: str | None = None, only: str = "") -> None:
+        from hdforce.nodes import common
+
+        if only != "link":
+            m = common.encoder_message(ns, self.joint, motor, motor_vel)
+            if name is not None:
+                m.name = [name]
+            self.motor.publish(m)
+        if only != "motor":
+            lk = common.encoder_message(ns, self.joint, link, link_vel)
+            if name is not None:
+                lk.name = [name]
+            self.link.publish(lk)
+
+
+def _setup(ros_context: Any, baseline_file: Path) -> tuple[Any, FakeBridge, Any]:
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from conftest import make_executor, spin_until
+    from hdforce.nodes.joint_module import JointModuleNode
+
+    # A unique node name: graph queries by name must not see another test's node.
+    node = JointModuleNode("joint1", CONFIG, baseline_file=str(baseline_file),
+                           node_name=f"joint1_module_{uuid.uuid4().hex[:8]}",
+                           context=ros_context)
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    node.trigger_activate()
+    bridge = FakeBridge(ros_context, "joint1")
+    ex = make_executor(ros_context, [node, bridge.node])
+    # wait for discovery both ways
+    assert spin_until(ex, lambda: bridge.motor.get_subscription_count() > 0
+                      and bridge.node.count_publishers("/joint1/effort_command") > 0, 10.0)
+    return node, bridge, ex
+
+
+N = 100.0  # gear ratio of config a
+
+
+def test_answers_each_sample_with_its_stamp(ros_context: Any, baseline_file: Path) -> None:
+    from conftest import spin_until
+
+    node, bridge, ex = _setup(ros_context, baseline_file)
+    for k in range(5):
+        bridge.send(k * 1_000_000, N * 1.0 + 0.01, 1.0)
+        assert spin_until(ex, lambda k=k: len(bridge.commands) > k, 5.0)
+    assert [ns for ns, _ in bridge.commands] == [k * 1_000_000 for k in range(5)]
+    assert all(math.isfinite(v) for _, v in bridge.commands)
+    assert node.answered == 5
+    node.destroy_node()
+    bridge.node.destroy_node()
+
+
+def test_repeated_stamp_gets_the_same_answer_without_a_new_step(ros_context: Any,
+                                                               baseline_file: Path) -> None:
+    from conftest import spin_until
+
+    node, bridge, ex = _setup(ros_context, baseline_file)
+    bridge.send(0, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: len(bridge.commands) == 1, 5.0)
+    steps = node.law.steps
+    bridge.send(0, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: len(bridge.commands) == 2, 5.0)
+    assert bridge.commands[0] == bridge.commands[1]
+    assert node.law.steps == steps
+    assert node.counters.repeated >= 1
+    node.destroy_node()
+    bridge.node.destroy_node()
+
+
+def test_rejections_keep_the_last_safe_state(ros_context: Any, baseline_file: Path) -> None:
+    from conftest import spin_until
+
+    node, bridge, ex = _setup(ros_context, baseline_file)
+    bridge.send(1_000_000, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: len(bridge.commands) == 1, 5.0)
+    first = bridge.commands[0][1]
+    steps = node.law.steps
+    # NaN: rejected, answered with the last motor torque, law untouched
+    bridge.send(2_000_000, math.nan, 1.0)
+    assert spin_until(ex, lambda: len(bridge.commands) == 2, 5.0)
+    assert bridge.commands[1] == (2_000_000, first)
+    assert node.counters.non_finite == 1
+    assert node.law.steps == steps
+    # stamp going backwards: rejected, no answer
+    bridge.send(500_000, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: node.counters.backwards == 1, 5.0)
+    # wrong joint name on the topic: rejected
+    bridge.send(3_000_000, N + 0.01, 1.0, name="joint7")
+    assert spin_until(ex, lambda: node.counters.wrong_joint >= 2, 5.0)
+    # a half whose partner never comes, then a complete newer sample
+    bridge.send(4_000_000, N + 0.01, 1.0, only="motor")
+    spin_until(ex, lambda: False, 0.2)
+    bridge.send(5_000_000, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: any(ns == 5_000_000 for ns, _ in bridge.commands), 5.0)
+    assert node.counters.missing_partner == 1
+    assert node.law.steps == steps + 1
+    node.destroy_node()
+    bridge.node.destroy_node()
+
+
+def test_configure_fails_with_one_line_for_unknown_joint(ros_context: Any) -> None:
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from hdforce.nodes.joint_module import JointModuleNode
+
+    node = JointModuleNode("joint9", CONFIG, context=ros_context)
+    assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    assert "unknown joint 'joint9'" in node.last_error
+    assert "\n" not in node.last_error
+    node.destroy_node()
+
+
+def test_constrained_run_without_baseline_is_refused(ros_context: Any) -> None:
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from hdforce.nodes.joint_module import JointModuleNode
+
+    node = JointModuleNode("joint1", CONFIG, context=ros_context)
+    assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    assert "baseline_file" in node.last_error
+    node.destroy_node()
+
+
+def test_subscribes_to_its_own_encoders_only(ros_context: Any, baseline_file: Path) -> None:
+    node, bridge, ex = _setup(ros_context, baseline_file)
+    topics = {name for name, _ in node.get_subscriber_names_and_types_by_node(
+        node.get_name(), node.get_namespace())}
+    assert topics <= {"/joint1/motor_encoder", "/joint1/link_encoder", "/parameter_events",
+                      "/clock"}
+    assert {"/joint1/motor_encoder", "/joint1/link_encoder"} <= topics
+    node.destroy_node()
+    bridge.node.destroy_node()
