@@ -24,7 +24,7 @@ demo: $(STAMP)
 	$(PY) scripts/demo.py
 
 test: $(STAMP)
-	$(PY) -m ruff check src sim_bridge tests scripts
+	$(PY) -m ruff check src sim_bridge tests scripts ros_ws
 	$(PY) -m mypy
 	$(PY) -m pytest -q -ra
 

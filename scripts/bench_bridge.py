@@ -73,7 +73,7 @@ def make_echo(names: list[str], context: Any) -> Any:
 
     class Echo(Node):
         def __init__(self) -> None:
-            super().__init__("bench_echo", context=context)
+            super().__init__("bench_echo", context=context, start_parameter_services=False)
             self.pending: dict[str, set[int]] = {}
             self.pubs = {}
             for j in names:

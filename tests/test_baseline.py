@@ -32,6 +32,8 @@ def test_interpolation_matches_np_interp_and_clamps() -> None:
     assert b.at_all(0.002).shape == (2,)
     with pytest.raises(ValueError):
         b.at(0, float("nan"))
+    with pytest.raises(IndexError):
+        b.at(-1, 0.0)
 
 
 def test_single_sample_is_constant() -> None:

@@ -172,6 +172,22 @@ class ZeroController(HoldingController):
         return 0.0
 
 
+def once(msgs: list[Any], republished: int) -> list[Any]:
+    """``msgs`` without the republications of an unanswered sample (lockstep republishes the
+    current sample every 50 ms while it waits: same stamp, same content). Checks that exactly
+    ``republished`` repeats were dropped and that each repeat equals the original."""
+    out: list[Any] = []
+    for m in msgs:
+        stamp = m if isinstance(m, int) else m[0]
+        prev = None if not out else (out[-1] if isinstance(out[-1], int) else out[-1][0])
+        if stamp == prev:
+            assert m == out[-1], "a republished sample must repeat the original"
+            continue
+        out.append(m)
+    assert len(msgs) - len(out) == republished
+    return out
+
+
 def rejected_total(c: dict[str, int]) -> int:
     return sum(v for k, v in c.items() if k.startswith("rejected_"))
 
@@ -189,12 +205,12 @@ def test_holding_controller_holds_arm_in_lockstep() -> None:
     assert res.bridge_counters["commands_accepted"] == 2 * steps
     assert rejected_total(res.bridge_counters) == 0
     assert res.safe_state == []
-    # Every sample published once, in order, stamped k * period, with both encoders of a pair
-    # on the same stamp.
+    # Every sample published in order (plus any republication while waiting), stamped
+    # k * period, with both encoders of a pair on the same stamp.
     stamps = [s for s, *_ in res.truth]
     assert stamps == [k * PERIOD_NS for k in range(steps + 1)]
     for topic, msgs in res.encoders.items():
-        assert [s for s, _, _ in msgs] == stamps, topic
+        assert [s for s, _, _ in once(msgs, res.bridge_counters["republished"])] == stamps, topic
     q0 = np.array([cfg.initial.q[j] for j in cfg.joint_names])
     q = np.array([p for _, p, _, _ in res.truth])
     assert np.max(np.abs(q - q0)) < HOLD_BOUND
@@ -212,7 +228,7 @@ def test_clock_and_constraint_ground_truth_on_the_wall() -> None:
     res = run_bridge(cfg, holders(cfg), duration=0.05)
     rec = res.extra["recorder"]
     stamps = [k * PERIOD_NS for k in range(51)]
-    assert rec.clock == stamps
+    assert once(rec.clock, res.bridge_counters["republished"]) == stamps
     assert [s for s, _ in rec.tau_c] == stamps
     phi = ConstraintFunction(cfg.constraint, cfg.plant)
     forces = np.array([f for _, f in rec.force])
@@ -239,14 +255,30 @@ def test_zero_torque_lets_the_arm_fall() -> None:
     assert np.max(np.abs(q - q0)) > 10 * HOLD_BOUND
 
 
+class HesitantController(HoldingController):
+    """Ignores the first delivery of sample 5; answers its republication (lockstep waits)."""
+
+    def _answer(self, ns: int, motor: tuple[float, float], link: tuple[float, float]) -> None:
+        if ns == 5 * PERIOD_NS and not getattr(self, "hesitated", False):
+            self.hesitated = True
+            return
+        super()._answer(ns, motor, link)
+
+
 def test_two_lockstep_runs_are_bit_identical() -> None:
+    """Also when one run had to republish a sample (the late answer changes nothing)."""
     cfg = mismatched_config()
     a = run_bridge(cfg, holders(cfg), duration=0.15, constrained=False)
-    b = run_bridge(cfg, holders(cfg), duration=0.15, constrained=False)
+    b = run_bridge(cfg, lambda ctx: [HesitantController(cfg, "joint1", context=ctx),
+                                     HoldingController(cfg, "joint2", context=ctx)],
+                   duration=0.15, constrained=False)
+    assert b.bridge_counters["republished"] >= 1
     assert a.encoders.keys() == b.encoders.keys()
     for topic in a.encoders:
-        assert len(a.encoders[topic]) == 151
-        assert a.encoders[topic] == b.encoders[topic], topic   # exact float equality
+        ea = once(a.encoders[topic], a.bridge_counters["republished"])
+        eb = once(b.encoders[topic], b.bridge_counters["republished"])
+        assert len(ea) == 151
+        assert ea == eb, topic   # exact float equality
     assert a.truth == b.truth
     # The noise is on: the motor encoder differs from the true rotor path (not a trivial stream).
     m = np.array([p for _, p, _ in a.encoders["/joint1/motor_encoder"]])
@@ -396,6 +428,16 @@ def test_realtime_mode_runs_and_counts_missing() -> None:
     assert res.safe_state == []
 
 
+def test_realtime_missing_module_is_braked() -> None:
+    cfg = load_config(CONFIG_A)
+    res = run_bridge(cfg, holders(cfg, ["joint1"]), mode="realtime", duration=0.3,
+                     startup_timeout=0.1, publish_ground_truth=False)
+    assert res.finished and res.bridge_counters["steps"] == 300
+    assert res.safe_state == ["joint2"]
+    assert res.brake_on == [0, 1]
+    assert res.bridge_counters["timeouts"] == 1
+
+
 def test_realtime_bookkeeping_late_stale_future(ros_context: Context) -> None:
     """Drives the real-time command path directly (no wall clock): deterministic counts."""
     cfg = load_config(CONFIG_A)
@@ -441,6 +483,22 @@ def test_bad_parameter_is_one_line_config_error(ros_context: Context) -> None:
         SimBridgeNode(cfg, mode="fast", context=ros_context)
     with pytest.raises(ConfigError, match=r"^parameter: duration: must be >= 0"):
         SimBridgeNode(cfg, duration=-1.0, context=ros_context)
+    with pytest.raises(ConfigError, match=r"simulation.control_period: must be a whole multiple"):
+        SimBridgeNode(cfg, control_period=0.0007, context=ros_context)
+
+
+def test_parameters_override_the_simulation_section(ros_context: Context) -> None:
+    cfg = load_config(CONFIG_A)
+    bridge = SimBridgeNode(cfg, control_period=0.002, physics_dt=0.00025, duration=1,
+                           context=ros_context)
+    try:
+        assert bridge.period_ns == 2_000_000
+        assert bridge.physics.control_period == 0.002
+        assert bridge.physics.physics_dt == 0.00025
+        assert bridge.duration == 1.0           # an integer parameter is accepted as seconds
+        assert bridge.command_timeout == cfg.simulation.command_timeout
+    finally:
+        bridge.destroy_node()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -480,7 +538,7 @@ def test_console_script_signal_exits_zero(sig: int) -> None:
 
 def test_console_script_duration_exits_zero_and_brakes_missing_modules() -> None:
     out = subprocess.run([*_script(), "--config", str(CONFIG_A), "--duration", "0.05",
-                          "--startup-timeout", "0.2", "--no-ground-truth"],
+                          "--startup-timeout", "0.2", "--no-ground-truth", "--free-space"],
                          env=ros_env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "safe state: joint1, joint2" in out.stderr
@@ -492,6 +550,7 @@ def test_console_script_duration_exits_zero_and_brakes_missing_modules() -> None
     (["--config", "BAD"], "simulation.physics_dt: must be > 0"),
     (["--config", str(CONFIG_A), "--mode", "lockstep", "--ros-args", "-p", "duration:=-2.0"],
      "parameter: duration: must be >= 0"),
+    (["--config", str(CONFIG_A), "--mode", "fast"], "--mode: invalid choice: 'fast'"),
 ])
 def test_console_script_bad_config_exits_two_with_one_line(
         args: list[str], fragment: str, tmp_path: Path) -> None:

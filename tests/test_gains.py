@@ -169,3 +169,30 @@ def test_cli_subprocess(tmp_path: Path) -> None:
                          text=True, timeout=120, env=env, check=False)
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
+class _Boom:
+    """A subcommand that fails at run time (registered for one test only)."""
+
+    def add_parser(self, subparsers: object) -> None:
+        subparsers.add_parser("boom", help="fails")  # type: ignore[attr-defined]
+
+    def run(self, args: object) -> int:
+        raise RuntimeError("kaput\nsecond line")
+
+
+BOOM = _Boom()
+
+
+def test_cli_registry_and_exit_codes(monkeypatch: pytest.MonkeyPatch,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    import hdforce.cli as cli
+
+    assert main(["--help"]) == 0
+    assert "gains" in capsys.readouterr().out
+    assert main(["no-such-command"]) == 2
+    capsys.readouterr()
+    monkeypatch.setitem(cli.COMMANDS, "boom", (f"{__name__}:BOOM", "fails"))
+    assert main(["boom"]) == 1
+    err = capsys.readouterr().err
+    assert err == "hdforce: runtime failure: RuntimeError: kaput\n"

@@ -72,9 +72,9 @@ class FakeBridge:
 
 
 def _setup(ros_context: Any, baseline_file: Path) -> tuple[Any, FakeBridge, Any]:
+    from conftest import make_executor, spin_until
     from rclpy.lifecycle import TransitionCallbackReturn
 
-    from conftest import make_executor, spin_until
     from hdforce.nodes.joint_module import JointModuleNode
 
     # A unique node name: graph queries by name must not see another test's node.
@@ -180,7 +180,7 @@ def test_constrained_run_without_baseline_is_refused(ros_context: Any) -> None:
 
 
 def test_subscribes_to_its_own_encoders_only(ros_context: Any, baseline_file: Path) -> None:
-    node, bridge, ex = _setup(ros_context, baseline_file)
+    node, bridge, _ex = _setup(ros_context, baseline_file)
     topics = {name for name, _ in node.get_subscriber_names_and_types_by_node(
         node.get_name(), node.get_namespace())}
     assert topics <= {"/joint1/motor_encoder", "/joint1/link_encoder", "/parameter_events",

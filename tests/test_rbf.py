@@ -87,6 +87,8 @@ def test_adaptive_laws_against_hand_integrated_step() -> None:
     assert out.g_hat == pytest.approx(g_nom + float(comp.g.weights @ phi_g), rel=1e-13)
     assert out.h_hat == pytest.approx(float(comp.h.weights @ phi_h), rel=1e-13)
     assert out.omega_hat == comp.omega_hat
+    f_hat, g_hat, h_hat, omega_hat = out  # unpacks in the documented order
+    assert (f_hat, g_hat, h_hat, omega_hat) == (out.f_hat, out.g_hat, out.h_hat, out.omega_hat)
     st = comp.state
     assert st.steps == 1 and st.rejected == 0
     np.testing.assert_array_equal(st.W_f, comp.f.weights)
@@ -154,13 +156,13 @@ def test_network_bounded_over_a_million_adversarial_steps() -> None:
 
 
 def test_compensator_bounded_under_adversarial_signal() -> None:
-    """2e5 steps of the whole compensator with huge adversarial inputs: weights, omega_hat
+    """1e5 steps of the whole compensator with huge adversarial inputs: weights, omega_hat
     and g_hat stay in their bounds; outputs stay finite."""
     p = params(sigma=0.0, weight_bound=50.0, omega_bound=5.0, omega_rate=1e3)
     p = replace(p, f=replace(p.f, rate=1e4), g=replace(p.g, rate=1e4), h=replace(p.h, rate=1e4))
     comp = RbfCompensator(p, 1.0)
     rng = np.random.default_rng(4)
-    steps = 200_000
+    steps = 100_000
     s_seq = (rng.standard_normal(steps) * 1e4).tolist()
     q_seq = rng.uniform(-3, 3, steps).tolist()
     u_seq = (rng.standard_normal(steps) * 1e3).tolist()

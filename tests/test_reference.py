@@ -200,3 +200,116 @@ def test_bad_on_constraint_configurations() -> None:
         TaskReference(far)
     with pytest.raises(ValueError):
         TaskReference(CONFIG_A).at(math.nan)
+
+
+def test_warm_start_history_does_not_change_the_answer() -> None:
+    walked = TaskReference(CONFIG_A)
+    for t in np.arange(0.0, 7.0, 0.001):
+        walked.at(float(t))
+    jumped = TaskReference(CONFIG_A)
+    a, b = walked.at(7.0), jumped.at(7.0)
+    np.testing.assert_allclose(a.q_d, b.q_d, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(a.qddot_d, b.qddot_d, atol=1e-10, rtol=0)
+    walked.reset()
+    c = walked.at(0.0)
+    assert c.q_d.tobytes() == TaskReference(CONFIG_A).at(0.0).q_d.tobytes()
+
+
+# ---------------------------------------------------------------- float fast paths
+
+
+def _chain(mountings: tuple[str, ...], constraint: dict[str, object]) -> Config:
+    """config_a's modules repeated to ``len(mountings)`` links with these mountings."""
+    raw = copy.deepcopy(CONFIG_A.raw)
+    proto = raw["plant"]["modules"]
+    mods = []
+    for k, mount in enumerate(mountings):
+        m = copy.deepcopy(proto[k % len(proto)])
+        m["name"] = f"joint{k + 1}"
+        m["mounting"] = mount
+        m["link"]["length"] = 0.7 + 0.15 * k
+        mods.append(m)
+    raw["plant"]["modules"] = mods
+    raw["constraint"] = constraint
+    names = [m["name"] for m in mods]
+    raw["task"]["references"] = {nm: {"type": "constant", "value": 0.3 * k}
+                                 for k, nm in enumerate(names)}
+    raw["initial_state"] = {"q": {nm: 0.5 for nm in names}, "qdot": {nm: 0.0 for nm in names}}
+    return parse_config(raw, CONFIG_A.path)
+
+
+FAST_CASES = [
+    (("serial", "base"), {"type": "line", "point": [1.0, 0.0], "normal": [1.0, 0.0]}),
+    (("serial", "serial"), {"type": "line", "point": [0.2, 0.4], "normal": [0.6, 0.8]}),
+    (("serial", "base", "serial"), {"type": "line", "point": [0.3, -0.1], "normal": [0.8, -0.6]}),
+    (("serial", "base", "base"), {"type": "circle", "center": [0.4, 0.3], "radius": 0.5}),
+    (("serial", "serial", "serial"), {"type": "circle", "center": [-0.2, 0.1], "radius": 1.1}),
+    (("serial", "serial"), {"type": "joint_cosine", "joint": "joint2", "offset": 0.425,
+                            "coefficient": 0.85}),
+    (("serial", "base"), {"type": "none"}),
+]
+
+
+@pytest.mark.parametrize(("mountings", "constraint"), FAST_CASES)
+def test_float_constraint_paths_equal_the_numpy_paths(mountings: tuple[str, ...],
+                                                      constraint: dict[str, object]) -> None:
+    cfg = _chain(mountings, constraint)
+    phi = ConstraintFunction(cfg.constraint, cfg.nominal)
+    rng = np.random.default_rng(3)
+    n = len(mountings)
+    for _ in range(40):
+        q = rng.uniform(-3.0, 3.0, n)
+        ql = q.tolist()
+        f, J = phi.phi_jacobian_float(ql)
+        assert f == pytest.approx(phi.phi(q), abs=1e-12)
+        assert phi.phi_float(ql) == pytest.approx(phi.phi(q), abs=1e-12)
+        np.testing.assert_allclose(J, phi.jacobian(q), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(phi.jacobian_float(ql), phi.jacobian(q), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(phi.hessian_float(ql), phi.hessian(q), atol=1e-12, rtol=0)
+    if not phi.active:
+        return
+    # Newton on a reachable point: perturb a point on the surface, solve both ways
+    k = n - 1
+    hits = 0
+    for _ in range(40):
+        q = rng.uniform(-3.0, 3.0, n)
+        try:
+            xn = phi.solve_for(k, q)
+        except ValueError:
+            with pytest.raises(ValueError, match=f"cannot put joint {k}"):
+                phi.solve_for_float(k, q.tolist())
+            continue
+        xf, Jf = phi.solve_for_jacobian_float(k, q.tolist())
+        np.testing.assert_allclose(xf, xn, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(Jf, phi.jacobian(xn), atol=1e-12, rtol=0)
+        assert xf == phi.solve_for_float(k, q.tolist())
+        hits += 1
+    assert hits > 0
+
+
+def test_reference_float_path_matches_a_numpy_reimplementation() -> None:
+    """TaskReference.at (plain floats) against eqs. 75-80 rebuilt with the numpy methods."""
+    cfg = CONFIG_A
+    ref = TaskReference(cfg)
+    phi = ConstraintFunction(cfg.constraint, cfg.nominal)
+    k = ref.on_index
+    for t in np.arange(0.0, 6.0, 0.037):
+        p = ref.at(float(t))
+        q = p.q_d.copy()
+        # Φ(q_d) = 0 and its implicit derivatives, with numpy
+        assert abs(phi.phi(q)) < 1e-12
+        J = phi.jacobian(q)
+        H = phi.hessian(q)
+        qd = p.qdot_d.copy()
+        qd[k] = 0.0
+        qd_k = -float(J @ qd) / J[k]
+        qd[k] = qd_k
+        qdd = p.qddot_d.copy()
+        qdd[k] = 0.0
+        qdd_k = -(float(J @ qdd) + float(qd @ H @ qd)) / J[k]
+        assert p.qdot_d[k] == pytest.approx(qd_k, abs=1e-12)
+        assert p.qddot_d[k] == pytest.approx(qdd_k, abs=1e-11)
+        np.testing.assert_allclose(p.J_phi, J, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(p.tau_d, J * p.f_d, atol=1e-11, rtol=0)
+        for arr in (p.q_d, p.qdot_d, p.qddot_d, p.J_phi, p.tau_d):
+            assert arr.dtype == np.float64 and arr.shape == (2,)

@@ -1,1 +1,2 @@
-"""MuJoCo simulation of harmonic-drive joint modules on a constraint surface, and its ROS 2 bridge node."""
+"""MuJoCo simulation of harmonic-drive joint modules on a constraint surface, and its
+ROS 2 bridge node."""

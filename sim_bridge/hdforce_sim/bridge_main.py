@@ -3,7 +3,8 @@
 Usage::
 
     hdforce-sim-bridge --config config/config_a.yaml [--mode lockstep|realtime]
-                       [--duration SIM_S] [--command-timeout WALL_S] [--no-ground-truth]
+                       [--duration SIM_S] [--command-timeout WALL_S]
+                       [--startup-timeout WALL_S] [--no-ground-truth] [--free-space]
                        [--ros-args -p name:=value ...]
 
 Exit status: 0 when ``duration`` is reached or on SIGINT/SIGTERM (node destroyed, context shut
@@ -19,15 +20,22 @@ import signal
 import sys
 from collections.abc import Sequence
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 from hdforce.errors import HdforceError
 from hdforce.nodes.common import ensure_local_discovery
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (exit status 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hdforce-sim-bridge",
-                                description="MuJoCo simulation bridge of hdforce (ROS 2).")
+    p = _Parser(prog="hdforce-sim-bridge",
+                description="MuJoCo simulation bridge of hdforce (ROS 2).")
     p.add_argument("--config", help="configuration file (else the 'config' parameter)")
     p.add_argument("--mode", choices=("lockstep", "realtime"))
     p.add_argument("--duration", type=float, help="simulation seconds; 0 = forever")
@@ -35,6 +43,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--startup-timeout", type=float,
                    help="wall seconds to wait for the first commands")
     p.add_argument("--no-ground-truth", action="store_true", help="do not publish /sim/*")
+    p.add_argument("--wait-for-recorder", action="store_true",
+                   help="start only when a recorder subscribes to every topic")
+    p.add_argument("--free-space", action="store_true",
+                   help="simulate without the constraint (free-space baseline runs)")
     return p
 
 
@@ -72,9 +84,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             params["command_timeout"] = args.command_timeout
         if args.startup_timeout is not None:
             params["startup_timeout"] = args.startup_timeout
+        if args.wait_for_recorder:
+            params["wait_for_recorder"] = True
         if args.no_ground_truth:
             params["publish_ground_truth"] = False
-        node = SimBridgeNode(config, **params)
+        node = SimBridgeNode(config, constrained=not args.free_space, **params)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop["requested"] and not node.finished and rclpy.ok():

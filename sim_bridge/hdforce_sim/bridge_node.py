@@ -143,6 +143,9 @@ class SimBridgeNode(Node):
         Encoder-noise seed passed to ``Physics`` (None: the configuration's).
     parameter_overrides : sequence of Parameter, optional
         Initial values of the node's parameters (win over ``--ros-args``).
+    parameter_services : bool
+        Start rclpy's parameter services (default False: six services fewer in every wait set
+        of the 1 kHz loop; parameters still come from overrides, ``-p`` and params files).
     **params
         Shorthand overrides: ``duration=2.0`` is ``Parameter("duration", value=2.0)``.
 
@@ -168,12 +171,13 @@ class SimBridgeNode(Node):
                  context: Context | None = None, node_name: str = "sim_bridge",
                  constrained: bool = True, seed: int | None = None,
                  parameter_overrides: Sequence[Parameter] | None = None,
-                 **params: Any) -> None:
+                 parameter_services: bool = False, **params: Any) -> None:
         overrides = list(parameter_overrides or [])
         if mode is not None:
             params["mode"] = mode
         overrides += [Parameter(k, value=v) for k, v in params.items()]
-        super().__init__(node_name, context=context, parameter_overrides=overrides)
+        super().__init__(node_name, context=context, parameter_overrides=overrides,
+                         start_parameter_services=parameter_services)
         try:
             self._setup(config, constrained, seed)
         except Exception:
@@ -232,6 +236,9 @@ class SimBridgeNode(Node):
             "wall seconds to wait for the first command of every module", D, 1e-6)
         self.publish_ground_truth: bool = self._declare(
             "publish_ground_truth", True, "publish /sim/* ground truth", B)
+        self.wait_for_recorder: bool = self._declare(
+            "wait_for_recorder", False, "before the first sample, wait (up to startup_timeout) "
+            "until a recorder subscribes to every published topic", B)
         dt = self._declare("physics_dt", 0.0, "integrator step (s); 0 = from the config", D, 0.0)
         period = self._declare("control_period", 0.0,
                                "control period (s); 0 = from the config", D, 0.0)
@@ -255,6 +262,7 @@ class SimBridgeNode(Node):
         self.finished = False
         self.failure: str | None = None          # set when the physics diverged
         self.started = False
+        self._created_wall = 0.0
         self.cmd = [0.0] * n                    # lockstep: command of the awaited sample
         self.got = [False] * n                  # lockstep: command of sample k received
         self.held_ns = [-1] * n                 # realtime: stamp of the held command
@@ -295,6 +303,8 @@ class SimBridgeNode(Node):
 
         # Preallocated messages (the stamp and values are rewritten each sample)
         self._clock_msg = Clock()
+        self._msg_motor = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
+        self._msg_link = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
         if self.mode == "lockstep":
             self.timer = self.create_timer(0.01, self._lockstep_tick)
         else:
@@ -319,17 +329,30 @@ class SimBridgeNode(Node):
         return self.k * self.period_ns
 
     def _publish_sample(self, republish: bool = False) -> None:
-        ns = self.stamp_ns
-        s = self.physics.sample()
-        ma, mv = s.motor_angle.tolist(), s.motor_velocity.tolist()
-        la, lv = s.link_angle.tolist(), s.link_velocity.tolist()
-        for i, j in enumerate(self.names):
-            self.pub_motor[i].publish(common.encoder_message(ns, j, ma[i], mv[i]))
-            self.pub_link[i].publish(common.encoder_message(ns, j, la[i], lv[i]))
-        common.set_stamp(self._clock_msg.clock, ns)
+        """Publish the current sample; ``republish`` resends the very same messages (no new
+        ``Physics.sample()``: that would draw new encoder noise and break determinism)."""
+        if not republish:
+            ns = self.stamp_ns
+            s = self.physics.sample()
+            ma, mv = s.motor_angle.tolist(), s.motor_velocity.tolist()
+            la, lv = s.link_angle.tolist(), s.link_velocity.tolist()
+            for i in range(self.n):
+                # Preallocated messages (rclpy serializes at publish, so reuse is safe).
+                m = self._msg_motor[i]
+                common.set_stamp(m.header.stamp, ns)
+                m.position = [ma[i]]
+                m.velocity = [mv[i]]
+                m = self._msg_link[i]
+                common.set_stamp(m.header.stamp, ns)
+                m.position = [la[i]]
+                m.velocity = [lv[i]]
+            common.set_stamp(self._clock_msg.clock, ns)
+        for i in range(self.n):
+            self.pub_motor[i].publish(self._msg_motor[i])
+            self.pub_link[i].publish(self._msg_link[i])
         self.pub_clock.publish(self._clock_msg)
         if self.publish_ground_truth and not republish:
-            self._publish_truth(ns)
+            self._publish_truth(self.stamp_ns)
         now = time.monotonic()
         self.last_publish = now
         if republish:
@@ -511,10 +534,27 @@ class SimBridgeNode(Node):
         self.last_command_wall = [now] * self.n
         self._publish_sample()
 
+    def _recorder_ready(self) -> bool:
+        """Every published topic has its recorder (and each encoder topic its module too)."""
+        pubs = [self.pub_clock, self.pub_status]
+        if self.publish_ground_truth:
+            pubs += [self.pub_joint_truth, self.pub_drive_truth, self.pub_tau_c, self.pub_f,
+                     self.pub_contact, self.pub_ee]
+        if any(p.get_subscription_count() < 1 for p in pubs):
+            return False
+        return all(p.get_subscription_count() >= 2 for p in [*self.pub_motor, *self.pub_link])
+
     def _lockstep_tick(self) -> None:
         if self.finished:
             return
         if not self.started:
+            if self.wait_for_recorder and not self._recorder_ready():
+                if self._created_wall == 0.0:
+                    self._created_wall = time.monotonic()
+                if time.monotonic() - self._created_wall < self.startup_timeout:
+                    return
+                self.get_logger().warning("starting without a recorder on every topic "
+                                          f"after {self.startup_timeout:g} s")
             self._start()
             return
         if all(self.braked):

@@ -44,7 +44,7 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
     laws = [JointModuleLaw(config, j, g, baseline if constrained else None) for j in names]
     physics = Physics(config, constrained=constrained)
     period = config.simulation.control_period
-    steps = int(round(duration / period)) + 1
+    steps = round(duration / period) + 1
     fields = ModuleTelemetry.field_names()
     t = np.zeros(steps)
     q = np.zeros((steps, n))

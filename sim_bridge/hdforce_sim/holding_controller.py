@@ -68,6 +68,7 @@ class HoldingController(Node):
     def __init__(self, config: Config, joint: str, *, context: Context | None = None,
                  link_stiffness: float = LINK_STIFFNESS, integral_rate: float = INTEGRAL_RATE,
                  node_name: str | None = None, **node_kwargs: Any) -> None:
+        node_kwargs.setdefault("start_parameter_services", False)
         super().__init__(node_name or f"hold_{joint}", context=context, **node_kwargs)
         nominal = config.nominal
         i = nominal.index(joint)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import bisect
 import math
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +70,8 @@ class FreeSpaceBaseline:
     names: tuple[str, ...]
     fingerprint: str
     source: str = "<memory>"
+    _t: list[float] = field(init=False, repr=False, default_factory=list)
+    _cols: list[list[float]] = field(init=False, repr=False, default_factory=list)
 
     def __post_init__(self) -> None:
         src = self.source
@@ -212,10 +214,14 @@ class FreeSpaceBaseline:
         """τ_free of joint ``joint_index`` at time ``t`` (N·m).
 
         Linear interpolation between samples, clamped at the ends (constant before the first
-        and after the last sample). A non-finite ``t`` raises :class:`ValueError`.
+        and after the last sample). A non-finite ``t`` raises :class:`ValueError`, an index
+        outside ``0..n-1`` :class:`IndexError`.
         """
-        col: list[float] = self._cols[joint_index]  # type: ignore[attr-defined]
-        times: list[float] = self._t  # type: ignore[attr-defined]
+        if not 0 <= joint_index < len(self._cols):
+            raise IndexError(f"joint index {joint_index} out of range for {len(self._cols)} "
+                             f"joints ({self.source})")
+        col = self._cols[joint_index]
+        times = self._t
         if not math.isfinite(t):
             raise ValueError(f"baseline lookup at non-finite time {t}")
         if t <= times[0]:

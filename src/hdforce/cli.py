@@ -39,6 +39,9 @@ class Subcommand(Protocol):
 COMMANDS: dict[str, tuple[str, str]] = {
     "gains": ("hdforce.cli:GAINS",
               "synthesize the controller gains (LMI, section 4.2) and write them as YAML"),
+    "run": ("hdforce.run_cmd:RUN", "run the task on the distributed node graph"),
+    "calibrate": ("hdforce.run_cmd:CALIBRATE",
+                  "record the free-space baseline of eq. 15 (cached)"),
 }
 
 

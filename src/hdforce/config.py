@@ -44,7 +44,7 @@ class _Loader(yaml.SafeLoader):
     """SafeLoader that reads ``1.0e4`` and ``1e-5`` as floats (YAML 1.2), not strings."""
 
 
-_Loader.add_implicit_resolver(
+_Loader.add_implicit_resolver(  # type: ignore[no-untyped-call]
     "tag:yaml.org,2002:float",
     re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
                 |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
@@ -57,7 +57,7 @@ _Loader.add_implicit_resolver(
 
 def read_yaml(text: str) -> Any:
     """Parse YAML text with floats read as in YAML 1.2 (``1e4`` is a number)."""
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    return yaml.load(text, Loader=_Loader)
 
 
 class _Node:
@@ -691,6 +691,16 @@ class Config:
         payload = {k: self.raw.get(k) for k in keys}
         text = json.dumps(payload, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def save(self, path: str | Path) -> Config:
+        """Write the configuration as YAML to ``path``; the Config loaded back from there.
+
+        Other processes load configurations by path: a modified Config (``with_overrides``)
+        must be saved before it is handed to a node in another process.
+        """
+        p = Path(path)
+        p.write_text(yaml.safe_dump(self.raw, sort_keys=False))
+        return load_config(p)
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> Config:
         """A new validated Config with ``overrides`` deep-merged into the raw YAML."""

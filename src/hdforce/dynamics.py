@@ -1,10 +1,11 @@
 """Rigid-link dynamics of a planar chain of modules in module coordinates (eq. 17), plain numpy.
 
 ``M(q) q̈ + C(q, q̇) q̇ + G(q) = u + τ_c`` (friction excluded), with ``q`` the module (link-side
-encoder) angles. Each link is a rigid body (mass, center of mass on its axis, inertia about the
-center of mass); each module's rotor is a point mass on its joint axis (a serial module's rotor rides
-on the previous link, a base module's rotor sits on the base). Rotor spin inertia is not part of this
-rigid-link model: the rotor is a separate degree of freedom behind the harmonic drive.
+encoder) angles. Each link is a rigid body (mass, center of mass on its axis, inertia about
+the center of mass); each module's rotor is a point mass on its joint axis (a serial module's
+rotor rides on the previous link, a base module's rotor sits on the base). Rotor spin inertia is
+not part of this rigid-link model: the rotor is a separate degree of freedom behind the harmonic
+drive.
 
 The controllers use this model with their *nominal* parameters only, to build the local nominal
 terms M_i0, G_i0 of eqs. 20-21 (see :mod:`hdforce.control_law`); the simulator never uses it.
@@ -108,8 +109,9 @@ class ChainDynamics:
     def inverse_dynamics(self, q: FloatArray, qdot: FloatArray, qddot: FloatArray
                          ) -> FloatArray:
         """M q̈ + C q̇ + G (n,), N·m."""
-        return self.mass_matrix(q) @ np.asarray(qddot, float) + self.coriolis(q, qdot) \
-            + self.gravity_torque(q)
+        out: FloatArray = self.mass_matrix(q) @ np.asarray(qddot, float) \
+            + self.coriolis(q, qdot) + self.gravity_torque(q)
+        return out
 
     def row(self, i: int, q: list[float], qdot: list[float], qddot: list[float]
             ) -> tuple[float, float]:

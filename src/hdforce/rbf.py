@@ -69,6 +69,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import mul
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -213,7 +215,7 @@ class AdaptiveRbfNetwork:
         """Ŵᵀ Φ(x) (eqs. 30, 34, 35) for one input of d floats."""
         phi = self._phi
         self.rbf.basis_into(x, phi)
-        return sum(wj * pj for wj, pj in zip(self._w, phi, strict=True))
+        return float(sum(map(mul, self._w, phi)))
 
     def adapt(self, gain: float, x: list[float], dt: float) -> None:
         """One explicit-Euler step of ``Ŵ̇ = η gain Φ(x) - σ Ŵ``, then projection.
@@ -247,15 +249,14 @@ class AdaptiveRbfNetwork:
 
     def _project(self) -> None:
         w = self._w
-        sq = sum(wj * wj for wj in w)
+        sq = sum(map(mul, w, w))
         if sq > self.weight_bound * self.weight_bound:
             r = self.weight_bound / math.sqrt(sq)
             w[:] = [wj * r for wj in w]
 
 
-@dataclass(frozen=True)
-class RbfOutputs:
-    """The compensators' outputs for one sample (all accelerations in rad/s² unless noted).
+class RbfOutputs(NamedTuple):
+    """The compensators' outputs for one sample (a named tuple: ``f, g, h, w = outputs``).
 
     Attributes
     ----------

@@ -16,11 +16,11 @@ Signals (``config.task.references[joint]``, :class:`~hdforce.config.Signal`)
     previous call's solution (advanced by its second-order Taylor step when the previous
     call is less than 0.1 s away), or from the module's initial angle
     ``config.initial.q[joint]`` on the first call and after :meth:`TaskReference.reset`:
-    the branch of the initial state is followed continuously. (Newton from the initial angle at every call would make
-    ``at(t)`` history-free but cost ~0.4 ms per call; with the warm start the same sequence of
-    calls gives bit-identical results, and different call histories agree to the solver's
-    tolerance.) Its velocity and acceleration are exact, by implicit differentiation of
-    Φ(q_d(t)) = 0::
+    the branch of the initial state is followed continuously. (Newton from the initial
+    angle at every call would make ``at(t)`` history-free but cost 2-3 times more; with the
+    warm start the same sequence of calls gives bit-identical results, and different call
+    histories agree to the solver's tolerance.) Its velocity and acceleration are exact, by
+    implicit differentiation of Φ(q_d(t)) = 0::
 
         J_k q̇_k = -Σ_{j≠k} J_j q̇_j
         J_k q̈_k = -Σ_{j≠k} J_j q̈_j - q̇ᵀ H q̇          (J = J_Φ(q_d), H = d²Φ/dq²)
@@ -162,6 +162,7 @@ class TaskReference:
         self.task = config.task
         self.duration = float(config.task.smooth_start)
         self.q0 = np.array([config.initial.q[j] for j in self.names], dtype=np.float64)
+        self._q0: list[float] = self.q0.tolist()
         self.signals = tuple(config.task.references[j] for j in self.names)
         self.constraint = ConstraintFunction(config.constraint, config.nominal)
         on = [i for i, s in enumerate(self.signals) if s.type == "on_constraint"]
@@ -229,11 +230,16 @@ class TaskReference:
         if not math.isfinite(t):
             raise ValueError(f"reference time must be finite, got {t}")
         s, sd, sdd = quintic_blend(t, self.duration)
-        q = np.empty(self.n)
-        qd = np.empty(self.n)
-        qdd = np.empty(self.n)
+        # Plain floats throughout (per-step path; numpy overhead dominates at n = 2..3), the
+        # arrays of the ReferencePoint are built once at the end.
+        n = self.n
+        q0 = self._q0
+        q = [0.0] * n
+        qd = [0.0] * n
+        qdd = [0.0] * n
+        k = self.on_index
         for i, sig in enumerate(self.signals):
-            if i == self.on_index:
+            if i == k:
                 # Newton's start: the previous solution, moved along its own Taylor series
                 # when the previous call was close in time (predictor; one Newton step then
                 # usually suffices)
@@ -242,45 +248,41 @@ class TaskReference:
                     q[i] = self._last_on + dt * (self._last_rate + 0.5 * dt * self._last_acc)
                 else:
                     q[i] = self._last_on
-                qd[i] = 0.0
-                qdd[i] = 0.0
                 continue
             v, r, a = signal_value(sig, t)
-            d = v - self.q0[i]
-            q[i] = self.q0[i] + s * d
+            d = v - q0[i]
+            q[i] = q0[i] + s * d
             qd[i] = sd * d + s * r
             qdd[i] = sdd * d + 2.0 * sd * r + s * a
-        k = self.on_index
-        J: FloatArray | None = None
+        J: list[float] | None = None
         if k >= 0:
             if self._fixed_angle is not None:
                 q[k] = self._fixed_angle
             else:
-                q = self.constraint.solve_for(k, q)
-                self._last_on = float(q[k])
-                J = self.constraint.jacobian(q)
-                if abs(J[k]) < 1e-9:
+                q, J = self.constraint.solve_for_jacobian_float(k, q)
+                self._last_on = q[k]
+                Jk = J[k]
+                if abs(Jk) < 1e-9:
                     raise ValueError(f"singular constraint for {self.names[k]} at t = {t:g} s "
-                                     f"(dPhi/dq = {J[k]:.3g})")
-                qd[k] = 0.0
-                qd[k] = -float(J @ qd) / J[k]
-                H = self.constraint.hessian(q)
-                qdd[k] = 0.0
-                qdd[k] = -(float(J @ qdd) + float(qd @ H @ qd)) / J[k]
+                                     f"(dPhi/dq = {Jk:.3g})")
+                # implicit differentiation of Φ(q_d(t)) = 0 (qd[k] = qdd[k] = 0 here)
+                qd[k] = -sum(Jj * vj for Jj, vj in zip(J, qd, strict=True)) / Jk
+                H = self.constraint.hessian_float(q)
+                curv = 0.0                                   # q̇ᵀ H q̇
+                for Ha, va in zip(H, qd, strict=True):
+                    curv += va * sum(hab * vb for hab, vb in zip(Ha, qd, strict=True))
+                qdd[k] = -(sum(Jj * aj for Jj, aj in zip(J, qdd, strict=True)) + curv) / Jk
                 self._last_t = t
-                self._last_rate = float(qd[k])
-                self._last_acc = float(qdd[k])
+                self._last_rate = qd[k]
+                self._last_acc = qdd[k]
         fv, fr, _ = signal_value(self.task.force, t)
         f_d = s * fv
         fdot_d = sd * fv + s * fr
-        if J is not None:
-            J_phi = J
-        elif self.constraint.active:
-            J_phi = self.constraint.jacobian(q)
-        else:
-            J_phi = np.zeros(self.n)
-        return ReferencePoint(t=t, q_d=q, qdot_d=qd, qddot_d=qdd, f_d=f_d, fdot_d=fdot_d,
-                              J_phi=J_phi, tau_d=J_phi * f_d)
+        if J is None:
+            J = self.constraint.jacobian_float(q) if self.constraint.active else [0.0] * n
+        return ReferencePoint(t=t, q_d=np.array(q), qdot_d=np.array(qd),
+                              qddot_d=np.array(qdd), f_d=f_d, fdot_d=fdot_d,
+                              J_phi=np.array(J), tau_d=np.array([Jj * f_d for Jj in J]))
 
 
 class ModuleReference:

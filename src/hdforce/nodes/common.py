@@ -54,6 +54,16 @@ TRUTH_QOS = QoSProfile(  # type: ignore[no-untyped-call]
 #: subscription to every executor wait set, which is rebuilt on each ``spin_once``; without
 #: them the lockstep loop runs markedly faster (``scripts/bench_bridge.py``). The price: a
 #: peer with incompatible QoS is not warned about.
+#: Recorders and monitors: reliable with a deep reader history, so that a subscriber that falls
+#: behind for a moment (one Python executor receiving every topic of a run) loses nothing; with
+#: depth 10 a monitor across processes kept only 980 of 1,501 samples of a 2-module run.
+RECORD_QOS = QoSProfile(  # type: ignore[no-untyped-call]
+    reliability=ReliabilityPolicy.RELIABLE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10000,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
 QUIET_PUBLISHER = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUBSCRIPTION = SubscriptionEventCallbacks(use_default_callbacks=False)
 

@@ -61,6 +61,10 @@ class RunOptions:
         Draw a progress bar on stderr.
     startup_timeout : float
         Wall seconds for every node to come up.
+    log_dir : Path or None
+        Where the child processes' output goes (``<node>.log``); None discards it.
+    probe : callable or None
+        Called with the monitor node at every spin of the run (tests inspect the ROS graph).
     """
 
     config: Config
@@ -75,6 +79,7 @@ class RunOptions:
     progress: bool = True
     startup_timeout: float = 60.0
     log_dir: Path | None = None
+    probe: Callable[[Any], None] | None = None
 
 
 @dataclass
@@ -141,7 +146,8 @@ def _module_args(opts: RunOptions, joint: str) -> list[str]:
 
 def _bridge_args(opts: RunOptions) -> list[str]:
     args = ["--config", opts.config.path, "--mode", opts.mode, "--duration",
-            repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout))]
+            repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout)),
+            "--wait-for-recorder"]
     if opts.free_space:
         args.append("--free-space")
     return args
@@ -184,10 +190,10 @@ def run_graph(opts: RunOptions) -> RunResult:
         monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx)
         executor.add_node(monitor)
         if opts.in_process:
+            from hdforce_sim.bridge_node import SimBridgeNode
             from rclpy.lifecycle import TransitionCallbackReturn
 
             from hdforce.nodes.joint_module import JointModuleNode
-            from hdforce_sim.bridge_node import SimBridgeNode
 
             for j in names:
                 node = JointModuleNode(
@@ -201,7 +207,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                 executor.add_node(node)
             bridge = SimBridgeNode(config, mode=opts.mode, context=ctx,
                                    constrained=not opts.free_space, duration=opts.duration,
-                                   startup_timeout=opts.startup_timeout)
+                                   startup_timeout=opts.startup_timeout,
+                                   wait_for_recorder=True)
             executor.add_node(bridge)
             finished: Callable[[], bool] = lambda: bool(bridge.finished)  # noqa: E731
             processes = 1
@@ -217,6 +224,25 @@ def run_graph(opts: RunOptions) -> RunResult:
                 children.append((j, subprocess.Popen(
                     [sys.executable, "-m", "hdforce.nodes.joint_module_main",
                      *_module_args(opts, j)], env=env, stdout=out, stderr=subprocess.STDOUT)))
+            # The modules' command and telemetry writers must be known to the monitor before
+            # the first sample, or the bag misses the first answers.
+            from hdforce.nodes.common import effort_command_topic
+            from hdforce.nodes.joint_module import telemetry_topic
+
+            wanted = [t for j in names for t in (effort_command_topic(j), telemetry_topic(j))]
+            deadline = time.monotonic() + opts.startup_timeout
+            while any(monitor.count_publishers(t) < 1 for t in wanted):
+                if interrupted["flag"]:
+                    raise RunError("interrupted")
+                for name, proc in children:
+                    if proc.poll() is not None:
+                        raise RunError(f"{name} exited with status {proc.returncode} while "
+                                       f"starting" + (f" (see {log_dir / name}.log)"
+                                                      if log_dir else ""))
+                if time.monotonic() > deadline:
+                    raise RunError(f"the joint modules did not come up within "
+                                   f"{opts.startup_timeout:g} s")
+                executor.spin_once(timeout_sec=0.05)
             out = open(log_dir / "sim_bridge.log", "wb") if log_dir else subprocess.DEVNULL
             if log_dir:
                 logs.append(out)
@@ -236,6 +262,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                                    f"end of the run" + (f" (see {opts.log_dir / name}.log)"
                                                         if opts.log_dir else ""))
             executor.spin_once(timeout_sec=0.05)
+            if opts.probe is not None:
+                opts.probe(monitor)
             progress.update(max(0, monitor.last_clock_ns) / NS_PER_S)
         # Drain what is still in flight.
         t_end = time.monotonic() + 0.5

@@ -21,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.logging import LoggingSeverity
     from rclpy.signals import SignalHandlerOptions
 
     from hdforce.nodes.common import ensure_local_discovery
@@ -57,18 +58,22 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         if not args.no_autostart:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            # The failure is printed once, below, as the command's one line.
+            node.get_logger().set_level(LoggingSeverity.FATAL)
+            ok = node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+            node.get_logger().set_level(LoggingSeverity.INFO)
+            if not ok:
                 print(f"hdforce-joint-module: {node.last_error}", file=sys.stderr)
                 return 2
             node.trigger_activate()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        while not stop["flag"] and rclpy.ok():
+        while not stop["flag"] and rclpy.ok():  # type: ignore[attr-defined]
             executor.spin_once(timeout_sec=0.1)
         node.get_logger().info(node.summary())
     finally:
         node.destroy_node()
-        if rclpy.ok():
+        if rclpy.ok():  # type: ignore[attr-defined]
             rclpy.shutdown()
     return code
 

@@ -120,7 +120,7 @@ class RunMonitor(Node):  # type: ignore[misc]
     def _subscribe(self, topic: str, cls: Any) -> Any:
         def callback(data: bytes) -> None:
             self._on_raw(topic, cls, data)
-        return self.create_subscription(cls, topic, callback, common.CONTROL_QOS, raw=True)
+        return self.create_subscription(cls, topic, callback, common.RECORD_QOS, raw=True)
 
     def _on_raw(self, topic: str, cls: Any, data: bytes) -> None:
         now = time.time_ns()

@@ -1,0 +1,87 @@
+"""Tier 2 and 3: the whole graph — bridge and joint modules — in one process and across processes.
+
+Short runs of the paper's configurations (smooth start shortened to 0.5 s) that assert tracking
+against the simulator's ground truth, and the decentralization of the graph: every joint node
+subscribes to its own two encoder topics only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hdforce.config import Config, load_config
+from hdforce.evaluation import compute_metrics
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HDFORCE_CACHE_DIR", str(tmp_path / "cache"))
+
+
+def _short(path: str, tmp_path: Path) -> Config:
+    cfg = load_config(path).with_overrides({"task": {"smooth_start": 0.5}})
+    return cfg.save(tmp_path / Path(path).name)
+
+
+def _run(cfg: Config, duration: float, in_process: bool, tmp_path: Path,
+         probe: Any = None) -> dict[str, Any]:
+    from hdforce.gains import gains_for, save_gains
+    from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
+
+    gains = tmp_path / "gains.yaml"
+    save_gains(gains_for(cfg), gains)
+    baseline = ensure_baseline(cfg, duration, gains_file=gains, in_process=in_process,
+                               progress=False, log=lambda s: None)
+    result = run_graph(RunOptions(config=cfg, duration=duration, in_process=in_process,
+                                  gains_file=gains, baseline_file=baseline,
+                                  bag_path=tmp_path / "bag", progress=False,
+                                  log_dir=tmp_path / "logs", probe=probe))
+    return compute_metrics(cfg, result.record, (1.0, duration), result.loop)
+
+
+def _check_tracking(m: dict[str, Any], duration: float) -> None:
+    assert m["loop"]["cycles"] == pytest.approx(duration * 1000 + 1, abs=2)
+    assert m["loop"]["missed_commands"] == 0
+    for joint, s in m["position_error_rad"].items():
+        assert s["max"] < 1e-3, (joint, s)
+    # the force converges onto f_d within a second of the end of the smooth start
+    assert m["force_error_n"]["max"] < 0.05, m["force_error_n"]
+    for joint, s in m["torque_estimate_error_nm"].items():
+        assert s["rms_percent_of_peak"] < 1.0, (joint, s)
+
+
+def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
+    cfg = _short("config/config_b.yaml", tmp_path)
+    m = _run(cfg, 2.0, True, tmp_path)
+    assert m["loop"]["processes"] == 1
+    _check_tracking(m, 2.0)
+    assert (tmp_path / "bag").exists()
+
+
+@pytest.mark.e2e
+def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> None:
+    cfg = _short("config/config_a.yaml", tmp_path)
+    seen: dict[str, set[str]] = {}
+
+    def probe(node: Any) -> None:
+        for j in cfg.joint_names:
+            try:
+                subs = node.get_subscriber_names_and_types_by_node(f"{j}_module", "/")
+            except Exception:  # the node may not be discovered yet
+                continue
+            if subs:
+                seen.setdefault(j, set()).update(name for name, _ in subs)
+
+    m = _run(cfg, 1.5, False, tmp_path, probe)
+    assert m["loop"]["processes"] == 1 + len(cfg.joint_names)
+    _check_tracking(m, 1.5)
+    allowed_extra = {"/parameter_events", "/clock"}
+    for j in cfg.joint_names:
+        own = {f"/{j}/motor_encoder", f"/{j}/link_encoder"}
+        assert own <= seen[j], (j, seen.get(j))
+        assert seen[j] - own <= allowed_extra, (j, seen[j])
+    assert np.isfinite(m["loop"]["real_time_factor"])
