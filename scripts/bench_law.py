@@ -49,7 +49,7 @@ DT = 1e-3
 def _stats(ns: list[int]) -> tuple[float, float]:
     """(median, p99) in µs of per-call times given in ns."""
     s = sorted(ns)
-    p99 = s[min(len(s) - 1, int(math.ceil(0.99 * len(s))) - 1)]
+    p99 = s[min(len(s) - 1, math.ceil(0.99 * len(s)) - 1)]
     return statistics.median(s) / 1e3, p99 / 1e3
 
 

@@ -313,3 +313,19 @@ def test_reference_float_path_matches_a_numpy_reimplementation() -> None:
         np.testing.assert_allclose(p.tau_d, J * p.f_d, atol=1e-11, rtol=0)
         for arr in (p.q_d, p.qdot_d, p.qddot_d, p.J_phi, p.tau_d):
             assert arr.dtype == np.float64 and arr.shape == (2,)
+
+
+@pytest.mark.parametrize("name", ["a", "b"])
+def test_at_lists_is_at_in_floats(name: str) -> None:
+    """at_lists (per-step path) gives exactly the numbers of at, and shares its warm start."""
+    a = TaskReference(CONFIGS[name])
+    b = TaskReference(CONFIGS[name])
+    for k, t in enumerate(np.arange(0.0, 4.0, 0.013)):
+        p = a.at(float(t))
+        # alternate the two calls on b: the warm start must not depend on which was used
+        r = b.at_lists(float(t)) if k % 2 == 0 else b.at(float(t))
+        for field in ("q_d", "qdot_d", "qddot_d", "J_phi"):
+            assert list(getattr(r, field)) == getattr(p, field).tolist(), field
+        assert (r.t, r.f_d, r.fdot_d) == (p.t, p.f_d, p.fdot_d)
+        assert [type(v) for v in b.at_lists(float(t)).q_d] == [float] * 2
+        assert p.tau_d.tolist() == [j * p.f_d for j in p.J_phi.tolist()]

@@ -498,7 +498,9 @@ class SynthesisParams:
     weight_integral, weight_position, weight_velocity : float
         Performance-output weights on the error states.
     weight_control : float
-        Performance-output weight on the control (acceleration) input.
+        Performance-output weight on the control (acceleration) input. The default 0.01 gives
+        a stable controller (A_c); 0.1 gave an A_c eigenvalue at +0.29 1/s, which drifts along
+        the constraint normal (see hdforce.lmi._check_controller_stable).
     noise_weight : float
         Measurement-noise weight (regularizes the output-feedback problem).
     gamma_margin : float
@@ -511,7 +513,7 @@ class SynthesisParams:
     weight_integral: float = 1.0
     weight_position: float = 1.0
     weight_velocity: float = 0.0
-    weight_control: float = 0.1
+    weight_control: float = 0.01
     noise_weight: float = 0.01
     gamma_margin: float = 1.05
 
@@ -1010,7 +1012,7 @@ def _parse_controller(n: _Node) -> ControllerParams:
         weight_integral=s.number("weight_integral", 1.0, ge=0),
         weight_position=s.number("weight_position", 1.0, ge=0),
         weight_velocity=s.number("weight_velocity", 0.0, ge=0),
-        weight_control=s.number("weight_control", 0.1, gt=0),
+        weight_control=s.number("weight_control", 0.01, gt=0),
         noise_weight=s.number("noise_weight", 0.01, gt=0),
         gamma_margin=s.number("gamma_margin", 1.05, ge=1.0))
     if synthesis.disc_radius >= synthesis.disc_center:

@@ -537,7 +537,9 @@ def synthesize(params: SynthesisParams, *, solver: str = SOLVER) -> Gains:
     spent = 0.0
     for settings in SOLVER_RETRIES:
         try:
-            return _synthesize_once(plant, params, solver, settings, spent)
+            gains = _synthesize_once(plant, params, solver, settings, spent)
+            _check_controller_stable(gains)
+            return gains
         except LmiInfeasibleError:
             raise
         except _RetryableError as exc:
@@ -545,6 +547,25 @@ def synthesize(params: SynthesisParams, *, solver: str = SOLVER) -> Gains:
             spent = exc.spent
     assert last is not None
     raise SynthesisError(str(last))
+
+
+def _check_controller_stable(gains: Gains) -> None:
+    """Refuse a controller whose own dynamics (A_c) are unstable.
+
+    On a constraint surface the plant cannot move along the constraint normal, so along that
+    direction the module's loop is open and the controller state evolves with A_c alone: an
+    unstable A_c then drifts and the force loop ends up fighting it. Measured in config a with
+    an A_c eigenvalue at +0.29 1/s: the force-loop integral of joint 2 doubled every ~2.5 s and
+    the force error grew from 0.01 N to 0.025 N between t = 10 s and 20 s (DESIGN §6 notes the
+    same kind of slow drift).
+    """
+    eig = np.linalg.eigvals(gains.A_c)
+    worst = float(np.max(eig.real))
+    if worst >= 0.0:
+        raise SynthesisError(
+            f"controller.synthesis: the synthesized controller is itself unstable (A_c "
+            f"eigenvalue {worst:+.3g} 1/s); along a constraint normal its loop is open and it "
+            f"would drift: change the weights (e.g. a smaller weight_control) or the disc")
 
 
 class _RetryableError(SynthesisError):

@@ -68,6 +68,7 @@ Integration is explicit Euler over ``dt`` (deterministic: same inputs, bit-ident
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from operator import mul
 from typing import NamedTuple
@@ -135,26 +136,29 @@ class GaussianRbf:
         sq = np.sum((xv[..., None, :] - self.centers) ** 2, axis=-1)
         return np.asarray(np.exp(self._scale * sq))
 
-    def basis_into(self, x: list[float], out: list[float]) -> None:
-        """Φ(x) for one input ``x`` (d floats) written into ``out`` (m floats), eq. 28."""
+    def basis_list(self, x: Sequence[float]) -> list[float]:
+        """Φ(x) for one input ``x`` (d floats) as a new list of m floats, eq. 28."""
         sc = self._scale
         exp = math.exp
         cols = self._cols
         if self.d == 1:
             x0 = x[0]
-            out[:] = [exp(sc * (x0 - a) * (x0 - a)) for a in cols[0]]
-        elif self.d == 2:
+            return [exp(sc * (x0 - a) * (x0 - a)) for a in cols[0]]
+        if self.d == 2:
             x0, x1 = x[0], x[1]
-            out[:] = [exp(sc * ((x0 - a) * (x0 - a) + (x1 - b) * (x1 - b)))
-                      for a, b in zip(cols[0], cols[1], strict=True)]
-        elif self.d == 3:
+            return [exp(sc * ((x0 - a) * (x0 - a) + (x1 - b) * (x1 - b)))
+                    for a, b in zip(cols[0], cols[1], strict=True)]
+        if self.d == 3:
             x0, x1, x2 = x[0], x[1], x[2]
-            out[:] = [exp(sc * ((x0 - a) * (x0 - a) + (x1 - b) * (x1 - b)
-                                + (x2 - c) * (x2 - c)))
-                      for a, b, c in zip(cols[0], cols[1], cols[2], strict=True)]
-        else:
-            out[:] = [exp(sc * sum((xk - ck) * (xk - ck) for xk, ck in zip(x, row, strict=True)))
-                      for row in self._rows]
+            return [exp(sc * ((x0 - a) * (x0 - a) + (x1 - b) * (x1 - b)
+                              + (x2 - c) * (x2 - c)))
+                    for a, b, c in zip(cols[0], cols[1], cols[2], strict=True)]
+        return [exp(sc * sum((xk - ck) * (xk - ck) for xk, ck in zip(x, row, strict=True)))
+                for row in self._rows]
+
+    def basis_into(self, x: Sequence[float], out: list[float]) -> None:
+        """Φ(x) for one input ``x`` (d floats) written into ``out`` (m floats), eq. 28."""
+        out[:] = self.basis_list(x)
 
 
 class AdaptiveRbfNetwork:
@@ -171,8 +175,10 @@ class AdaptiveRbfNetwork:
 
     Notes
     -----
-    The weights and the basis buffer are Python float lists of length m, allocated once and
-    updated in place (fast per-sample path); :attr:`weights` returns a numpy copy.
+    The weights are a Python float list of length m updated in place (fast per-sample
+    path); :attr:`weights` returns a numpy copy. The basis Φ(x) of the last input is kept:
+    :meth:`adapt` right after :meth:`output` at the same input (what a control step does)
+    reuses it instead of recomputing it (the same numbers, bit for bit).
     """
 
     def __init__(self, params: RbfNetParams, sigma: float, weight_bound: float) -> None:
@@ -183,7 +189,8 @@ class AdaptiveRbfNetwork:
         if self.rate < 0.0 or self.sigma < 0.0 or not self.weight_bound > 0.0:
             raise ValueError("rate and sigma must be >= 0 and weight_bound > 0")
         self._w = [0.0] * self.rbf.m
-        self._phi = [0.0] * self.rbf.m
+        self._phi: list[float] = [0.0] * self.rbf.m
+        self._phi_key: tuple[float, ...] | None = None     # the input _phi belongs to
 
     @property
     def m(self) -> int:
@@ -213,9 +220,15 @@ class AdaptiveRbfNetwork:
 
     def output(self, x: list[float]) -> float:
         """Ŵᵀ Φ(x) (eqs. 30, 34, 35) for one input of d floats."""
-        phi = self._phi
-        self.rbf.basis_into(x, phi)
-        return float(sum(map(mul, self._w, phi)))
+        return float(sum(map(mul, self._w, self._basis(x))))
+
+    def _basis(self, x: Sequence[float]) -> list[float]:
+        """Φ(x) (m floats), recomputed only when ``x`` differs from the last input."""
+        key = tuple(x)
+        if key != self._phi_key:
+            self._phi = self.rbf.basis_list(key)
+            self._phi_key = key
+        return self._phi
 
     def adapt(self, gain: float, x: list[float], dt: float) -> None:
         """One explicit-Euler step of ``Ŵ̇ = η gain Φ(x) - σ Ŵ``, then projection.
@@ -236,8 +249,7 @@ class AdaptiveRbfNetwork:
             if decay != 1.0:
                 self._w[:] = [decay * wj for wj in self._w]
             return
-        phi = self._phi
-        self.rbf.basis_into(x, phi)
+        phi = self._basis(x)
         # An absurd step is clipped where projection would make the difference < 1e-12
         # relative: keeps every intermediate finite (no inf * 0 = NaN in the projection).
         k_max = 1e12 * self.weight_bound
@@ -365,19 +377,18 @@ class RbfCompensator:
         self._xf[0] = q
         self._xf[1] = qdot
         self._xg[0] = q
-        xh = self._xh
-        if isinstance(x_e_abs, (list, tuple)):
+        if isinstance(x_e_abs, np.ndarray) and x_e_abs.ndim == 1:
+            vals = x_e_abs.tolist()
+        elif isinstance(x_e_abs, (list, tuple)):
             vals = x_e_abs
         else:
             vals = np.asarray(x_e_abs, dtype=np.float64).reshape(-1).tolist()
-        if len(vals) != len(xh):
-            raise ValueError(f"|x_e| must have {len(xh)} entries, got {len(vals)}")
-        ok = math.isfinite(q) and math.isfinite(qdot)
-        for j, v in enumerate(vals):
-            a = abs(float(v))
-            ok = ok and math.isfinite(a)
-            xh[j] = a
-        return ok
+        if len(vals) != len(self._xh):
+            raise ValueError(f"|x_e| must have {len(self._xh)} entries, got {len(vals)}")
+        isfinite = math.isfinite
+        xh = [abs(float(v)) for v in vals]
+        self._xh = xh
+        return isfinite(q) and isfinite(qdot) and all(map(isfinite, xh))
 
     def _clip_g(self, g: float) -> float:
         if g < self.g_min:

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -125,6 +126,30 @@ class ReferencePoint:
     fdot_d: float
     J_phi: FloatArray
     tau_d: FloatArray
+
+
+class ReferenceLists(NamedTuple):
+    """:class:`ReferencePoint` in plain Python floats (new lists on every call).
+
+    Attributes
+    ----------
+    t : float
+        Time (s).
+    q_d, qdot_d, qddot_d : list of n float
+        Position (rad), velocity (rad/s) and acceleration (rad/s²) references, module order.
+    f_d, fdot_d : float
+        Desired constraint force (N) and its rate (N/s).
+    J_phi : list of n float
+        J_Φ(q_d) (eq. 18), zeros without a constraint; τ_d,i = J_phi[i] · f_d (N·m).
+    """
+
+    t: float
+    q_d: list[float]
+    qdot_d: list[float]
+    qddot_d: list[float]
+    f_d: float
+    fdot_d: float
+    J_phi: list[float]
 
 
 @dataclass(frozen=True)
@@ -221,24 +246,43 @@ class TaskReference:
     def at(self, t: float) -> ReferencePoint:
         """References of every module at time ``t`` (s).
 
+        :meth:`at_lists` with the lists turned into arrays (the same numbers).
+
         Raises
         ------
         ValueError
             If ``t`` is not finite, or the on_constraint module cannot reach the surface or
             sits at a singular point (J_Φ,k = 0) at this time.
         """
+        r = self.at_lists(t)
+        J_phi = np.array(r.J_phi)
+        return ReferencePoint(t=t, q_d=np.array(r.q_d), qdot_d=np.array(r.qdot_d),
+                              qddot_d=np.array(r.qddot_d), f_d=r.f_d, fdot_d=r.fdot_d,
+                              J_phi=J_phi, tau_d=J_phi * r.f_d)
+
+    def at_lists(self, t: float) -> ReferenceLists:
+        """:meth:`at` in plain Python floats and lists (the per-step fast path).
+
+        Calls to :meth:`at` and :meth:`at_lists` share the Newton warm start: a sequence of
+        calls gives the same numbers whichever of the two is used.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`at`.
+        """
         if not math.isfinite(t):
             raise ValueError(f"reference time must be finite, got {t}")
         s, sd, sdd = quintic_blend(t, self.duration)
-        # Plain floats throughout (per-step path; numpy overhead dominates at n = 2..3), the
-        # arrays of the ReferencePoint are built once at the end.
+        # Plain floats throughout (per-step path; numpy overhead dominates at n = 2..3).
         n = self.n
         q0 = self._q0
+        signals = self.signals
         q = [0.0] * n
         qd = [0.0] * n
         qdd = [0.0] * n
         k = self.on_index
-        for i, sig in enumerate(self.signals):
+        for i in range(n):
             if i == k:
                 # Newton's start: the previous solution, moved along its own Taylor series
                 # when the previous call was close in time (predictor; one Newton step then
@@ -249,7 +293,7 @@ class TaskReference:
                 else:
                     q[i] = self._last_on
                 continue
-            v, r, a = signal_value(sig, t)
+            v, r, a = signal_value(signals[i], t)
             d = v - q0[i]
             q[i] = q0[i] + s * d
             qd[i] = sd * d + s * r
@@ -265,13 +309,22 @@ class TaskReference:
                 if abs(Jk) < 1e-9:
                     raise ValueError(f"singular constraint for {self.names[k]} at t = {t:g} s "
                                      f"(dPhi/dq = {Jk:.3g})")
-                # implicit differentiation of Φ(q_d(t)) = 0 (qd[k] = qdd[k] = 0 here)
-                qd[k] = -sum(Jj * vj for Jj, vj in zip(J, qd, strict=True)) / Jk
+                # implicit differentiation of Φ(q_d(t)) = 0 (qd[k] = qdd[k] = 0 so far)
+                J_qd = 0.0
+                J_qdd = 0.0
+                for j in range(n):
+                    J_qd += J[j] * qd[j]
+                    J_qdd += J[j] * qdd[j]
+                qd[k] = -J_qd / Jk
                 H = self.constraint.hessian_float(q)
                 curv = 0.0                                   # q̇ᵀ H q̇
-                for Ha, va in zip(H, qd, strict=True):
-                    curv += va * sum(hab * vb for hab, vb in zip(Ha, qd, strict=True))
-                qdd[k] = -(sum(Jj * aj for Jj, aj in zip(J, qdd, strict=True)) + curv) / Jk
+                for a_ in range(n):
+                    Ha = H[a_]
+                    row = 0.0
+                    for b_ in range(n):
+                        row += Ha[b_] * qd[b_]
+                    curv += qd[a_] * row
+                qdd[k] = -(J_qdd + curv) / Jk
                 self._last_t = t
                 self._last_rate = qd[k]
                 self._last_acc = qdd[k]
@@ -280,9 +333,7 @@ class TaskReference:
         fdot_d = sd * fv + s * fr
         if J is None:
             J = self.constraint.jacobian_float(q) if self.constraint.active else [0.0] * n
-        return ReferencePoint(t=t, q_d=np.array(q), qdot_d=np.array(qd),
-                              qddot_d=np.array(qdd), f_d=f_d, fdot_d=fdot_d,
-                              J_phi=np.array(J), tau_d=np.array([Jj * f_d for Jj in J]))
+        return ReferenceLists(t, q, qd, qdd, f_d, fdot_d, J)
 
 
 class ModuleReference:
@@ -306,8 +357,9 @@ class ModuleReference:
 
     def at(self, t: float) -> ModuleReferencePoint:
         """This module's q_d, q̇_d, q̈_d, f_d, ḟ_d, J_Φ,i and τ_d,i at time ``t`` (s)."""
-        r = self.task_reference.at(t)
+        r = self.task_reference.at_lists(t)
         i = self.index
-        return ModuleReferencePoint(t=t, q_d=float(r.q_d[i]), qdot_d=float(r.qdot_d[i]),
-                                    qddot_d=float(r.qddot_d[i]), f_d=r.f_d, fdot_d=r.fdot_d,
-                                    J_phi=float(r.J_phi[i]), tau_d=float(r.tau_d[i]))
+        J_i = r.J_phi[i]
+        return ModuleReferencePoint(t=t, q_d=r.q_d[i], qdot_d=r.qdot_d[i],
+                                    qddot_d=r.qddot_d[i], f_d=r.f_d, fdot_d=r.fdot_d,
+                                    J_phi=J_i, tau_d=J_i * r.f_d)

@@ -166,7 +166,7 @@ def run_graph(opts: RunOptions) -> RunResult:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from hdforce.nodes.run_monitor import RunMonitor
+    from hdforce.nodes.run_monitor import RunMonitor, run_custom_data
 
     ensure_local_discovery()
     config = opts.config
@@ -187,7 +187,8 @@ def run_graph(opts: RunOptions) -> RunResult:
     executor = SingleThreadedExecutor(context=ctx)
     wall0 = time.monotonic()
     try:
-        monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx)
+        monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx,
+                             custom_data=run_custom_data(opts) if opts.bag_path else None)
         executor.add_node(monitor)
         if opts.in_process:
             from hdforce_sim.bridge_node import SimBridgeNode
@@ -294,6 +295,7 @@ def run_graph(opts: RunOptions) -> RunResult:
             "wall_time_s": time.monotonic() - wall0,
             "bridge_counters": status,
         }
+        monitor.set_loop(loop)
         return RunResult(record=record, loop=loop, status=status,
                          bag_path=opts.bag_path)
     finally:

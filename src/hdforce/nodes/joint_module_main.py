@@ -21,7 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.lifecycle import TransitionCallbackReturn
-    from rclpy.logging import LoggingSeverity
+    from rclpy.logging import LoggingSeverity  # type: ignore[attr-defined]
     from rclpy.signals import SignalHandlerOptions
 
     from hdforce.nodes.common import ensure_local_discovery

@@ -1,139 +1,114 @@
-"""The run monitor: records every topic of a run to a bag and collects the evaluation streams.
+"""The run monitor: records every topic of a run and collects the evaluation streams.
 
-It subscribes with ``raw=True`` (the CDR bytes as they came off the wire, which is what a
-rosbag2 file stores), writes each message to a rosbag2 bag through the ``rosbags`` writer, and
-deserializes (with rclpy's own serialization) only what the metrics need: the ground truth, each
-module's telemetry and the bridge's status. It is an *evaluation* node: nothing it reads ever goes
-back to a controller.
+:class:`RunMonitor` is a :class:`hdforce.nodes.recorder.Recorder` of every topic of the run
+(:func:`run_topics`, subscribed before the bridge starts) that also hands each message to a
+:class:`RunStreams`. ``RunStreams`` is the pure collection of the evaluation streams: it
+deserializes (with rclpy's own serialization) only what the metrics need (the ground truth,
+each module's telemetry, the bridge's status, ``/clock``) and aligns them into a
+:class:`hdforce.evaluation.RunRecord`. ``hdforce report`` feeds the same class from a bag, so a
+report from the bag and the run's own metrics come from one code path. It is an *evaluation*
+node: nothing it reads ever goes back to a controller.
 """
 
 from __future__ import annotations
 
+import json
 import math
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
-from rclpy.node import Node
+from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from hdforce.bag import encode_blob
 from hdforce.control_law import ModuleTelemetry
 from hdforce.evaluation import RunRecord
 from hdforce.nodes import common
-from hdforce.nodes.joint_module import telemetry_topic
+from hdforce.nodes.recorder import Recorder
+from hdforce.nodes.recorder import run_topics as _run_topic_names
 
-_TYPE_NAMES = {
-    JointState: "sensor_msgs/msg/JointState",
-    Clock: "rosgraph_msgs/msg/Clock",
-    Vector3Stamped: "geometry_msgs/msg/Vector3Stamped",
-    WrenchStamped: "geometry_msgs/msg/WrenchStamped",
-    PointStamped: "geometry_msgs/msg/PointStamped",
-    DiagnosticArray: "diagnostic_msgs/msg/DiagnosticArray",
-}
-
-
-def run_topics(names: Sequence[str]) -> list[tuple[str, Any]]:
-    """Every topic of a run, with its message class."""
-    topics: list[tuple[str, Any]] = [(common.CLOCK_TOPIC, Clock)]
-    topics += [
-        (common.JOINT_TRUTH_TOPIC, JointState),
-        (common.DRIVE_TRUTH_TOPIC, JointState),
-        (common.CONSTRAINT_TORQUE_TOPIC, JointState),
-        (common.CONSTRAINT_FORCE_TOPIC, Vector3Stamped),
-        (common.CONTACT_FORCE_TOPIC, WrenchStamped),
-        (common.END_EFFECTOR_TOPIC, PointStamped),
-        (common.STATUS_TOPIC, DiagnosticArray),
-    ]
-    for j in names:
-        topics += [
-            (common.motor_encoder_topic(j), JointState),
-            (common.link_encoder_topic(j), JointState),
-            (common.effort_command_topic(j), JointState),
-            (telemetry_topic(j), JointState),
-        ]
-    return topics
+#: custom_data keys of a run's bag (see :func:`run_custom_data`).
+KEY_CONFIG_PATH = "hdforce.config_path"
+KEY_CONFIG_YAML = "hdforce.config_yaml"
+KEY_GAINS_YAML = "hdforce.gains_yaml"
+KEY_BASELINE_PATH = "hdforce.baseline_path"
+KEY_BASELINE_NPZ = "hdforce.baseline_npz_zlib_b64"
+KEY_DURATION = "hdforce.duration_s"
+KEY_MODE = "hdforce.mode"
+KEY_FREE_SPACE = "hdforce.free_space"
+KEY_IN_PROCESS = "hdforce.in_process"
+KEY_LOOP = "hdforce.loop_json"
 
 
-class BagSink:
-    """A rosbag2 writer (mcap or sqlite3) fed with serialized messages."""
-
-    def __init__(self, path: Path, topics: Sequence[tuple[str, Any]], storage: str = "mcap"
-                 ) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        from rosbags.typesys import Stores, get_typestore
-
-        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-        self.path = path
-        self.writer = Writer(path, version=9, storage_plugin=plugin)
-        self.writer.open()
-        store = get_typestore(Stores.ROS2_JAZZY)
-        self.connections = {
-            topic: self.writer.add_connection(topic, _TYPE_NAMES[cls], typestore=store)
-            for topic, cls in topics}
-        self.count = 0
-
-    def write(self, topic: str, data: bytes, timestamp_ns: int) -> None:
-        self.writer.write(self.connections[topic], timestamp_ns, data)
-        self.count += 1
-
-    def close(self) -> None:
-        self.writer.close()
+def run_topics(names: Sequence[str]) -> list[tuple[str, str]]:
+    """Every topic of a run with joints ``names``, with its type name."""
+    return _run_topic_names(names)
 
 
-class RunMonitor(Node):  # type: ignore[misc]
-    """Collects a run's evaluation streams and (optionally) records every topic to a bag.
+def run_custom_data(opts: Any) -> dict[str, str]:
+    """What a bag of a run stores so that ``report`` and ``replay --redrive`` need only it.
+
+    Parameters
+    ----------
+    opts : hdforce.nodes.graph.RunOptions
+        The run's options: the configuration file's text, the gains file's text and the
+        free-space baseline file (zlib + base64) are embedded, with the duration and mode.
+    """
+    config = opts.config
+    data = {
+        KEY_CONFIG_PATH: str(config.path),
+        KEY_DURATION: repr(float(opts.duration)),
+        KEY_MODE: str(opts.mode),
+        KEY_FREE_SPACE: str(bool(opts.free_space)).lower(),
+        KEY_IN_PROCESS: str(bool(opts.in_process)).lower(),
+    }
+    try:
+        data[KEY_CONFIG_YAML] = Path(config.path).read_text()
+    except OSError:
+        pass
+    if opts.gains_file is not None:
+        data[KEY_GAINS_YAML] = Path(opts.gains_file).read_text()
+    if opts.baseline_file is not None and not opts.free_space:
+        data[KEY_BASELINE_PATH] = str(opts.baseline_file)
+        data[KEY_BASELINE_NPZ] = encode_blob(Path(opts.baseline_file).read_bytes())
+    return data
+
+
+class RunStreams:
+    """The evaluation streams of a run, fed message by message (from the wire or a bag).
 
     Parameters
     ----------
     names : sequence of str
         Joint names.
-    bag_path : Path or None
-        Where to write the bag (must not exist); None records nothing.
-    storage : {"mcap", "sqlite3"}
-    context : rclpy Context, optional
     """
 
-    def __init__(self, names: Sequence[str], bag_path: Path | None = None,
-                 storage: str = "mcap", *, context: Any = None,
-                 node_name: str = "hdforce_run_monitor") -> None:
-        super().__init__(node_name, context=context)
+    def __init__(self, names: Sequence[str]) -> None:
         self.names = tuple(names)
-        self.topics = run_topics(self.names)
-        self.bag = BagSink(bag_path, self.topics, storage) if bag_path is not None else None
         self.truth: dict[int, tuple[list[float], list[float]]] = {}
         self.force: dict[int, float] = {}
         self.drive: dict[int, list[float]] = {}
         self.telemetry: dict[str, dict[int, list[float]]] = {j: {} for j in self.names}
         self.status: dict[str, str] = {}
         self.last_clock_ns = -1
-        self.first_wall: float | None = None
-        self.last_wall: float | None = None
-        self.messages = 0
-        self._subs = [self._subscribe(topic, cls) for topic, cls in self.topics]
+        #: Receive times (ns since the epoch) of the first and last /clock message.
+        self.first_clock_wall_ns: int | None = None
+        self.last_clock_wall_ns: int | None = None
+        self._tele_topics = {f"/{j}/telemetry": j for j in self.names}
 
-    def _subscribe(self, topic: str, cls: Any) -> Any:
-        def callback(data: bytes) -> None:
-            self._on_raw(topic, cls, data)
-        return self.create_subscription(cls, topic, callback, common.RECORD_QOS, raw=True)
-
-    def _on_raw(self, topic: str, cls: Any, data: bytes) -> None:
-        now = time.time_ns()
-        self.messages += 1
-        if self.bag is not None:
-            self.bag.write(topic, data, now)
+    def feed(self, topic: str, data: bytes, timestamp_ns: int) -> None:
+        """One serialized message of ``topic`` received at ``timestamp_ns`` (ns since epoch)."""
         if topic == common.CLOCK_TOPIC:
             msg = deserialize_message(data, Clock)
             self.last_clock_ns = common.time_to_ns(msg.clock)
-            wall = time.monotonic()
-            if self.first_wall is None:
-                self.first_wall = wall
-            self.last_wall = wall
+            if self.first_clock_wall_ns is None:
+                self.first_clock_wall_ns = timestamp_ns
+            self.last_clock_wall_ns = timestamp_ns
         elif topic == common.JOINT_TRUTH_TOPIC:
             js = deserialize_message(data, JointState)
             self.truth[common.stamp_ns(js)] = (list(js.position), list(js.effort))
@@ -148,22 +123,16 @@ class RunMonitor(Node):  # type: ignore[misc]
             for st in arr.status:
                 for kv in st.values:
                     self.status[kv.key] = kv.value
-        elif topic.endswith("/telemetry"):
-            joint = topic.split("/")[1]
+        elif topic in self._tele_topics:
             js = deserialize_message(data, JointState)
-            if joint in self.telemetry:
-                self.telemetry[joint][common.stamp_ns(js)] = list(js.position)
-
-    def close(self) -> None:
-        if self.bag is not None:
-            self.bag.close()
-            self.bag = None
+            self.telemetry[self._tele_topics[topic]][common.stamp_ns(js)] = list(js.position)
 
     @property
     def wall_span(self) -> float:
-        if self.first_wall is None or self.last_wall is None:
+        """Wall seconds between the first and the last /clock message (NaN before two)."""
+        if self.first_clock_wall_ns is None or self.last_clock_wall_ns is None:
             return math.nan
-        return self.last_wall - self.first_wall
+        return (self.last_clock_wall_ns - self.first_clock_wall_ns) / common.NS_PER_S
 
     def record(self) -> RunRecord:
         """The collected streams aligned on the ground-truth stamps."""
@@ -197,3 +166,51 @@ class RunMonitor(Node):  # type: ignore[misc]
         return RunRecord(names=self.names, time=t, link_angle=q, joint_torque=tau,
                          constraint_force=f, tau_hat=tau_hat, motor_torque=motor,
                          telemetry=tele, telemetry_fields=fields)
+
+
+class RunMonitor(Recorder):
+    """Collects a run's evaluation streams and (optionally) records every topic to a bag.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Joint names.
+    bag_path : Path or None
+        Where to write the bag (must not exist); None records nothing.
+    storage : {"mcap", "sqlite3"}
+    context : rclpy Context, optional
+    custom_data : mapping, optional
+        The bag's ``custom_data`` (:func:`run_custom_data`).
+    """
+
+    def __init__(self, names: Sequence[str], bag_path: Path | None = None,
+                 storage: str = "mcap", *, context: Any = None,
+                 node_name: str = "hdforce_run_monitor",
+                 custom_data: dict[str, str] | None = None) -> None:
+        self.streams = RunStreams(names)
+        self.names = tuple(names)
+        super().__init__(bag_path, storage, run_topics(self.names), custom_data=custom_data,
+                         context=context, node_name=node_name)
+
+    def on_message(self, topic: str, data: bytes, timestamp_ns: int) -> None:
+        self.streams.feed(topic, data, timestamp_ns)
+
+    @property
+    def status(self) -> dict[str, str]:
+        return self.streams.status
+
+    @property
+    def last_clock_ns(self) -> int:
+        return self.streams.last_clock_ns
+
+    @property
+    def wall_span(self) -> float:
+        return self.streams.wall_span
+
+    def set_loop(self, loop: dict[str, Any]) -> None:
+        """Store the run's loop figures in the bag (``hdforce report`` reads them back)."""
+        self.set_custom_data(KEY_LOOP, json.dumps(loop, default=str))
+
+    def record(self) -> RunRecord:
+        """The collected streams aligned on the ground-truth stamps."""
+        return self.streams.record()
