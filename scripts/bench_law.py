@@ -12,6 +12,9 @@ the same statistics for the parts it is made of, each timed alone on the same in
 ``J_phi``          ``ConstraintFunction.jacobian`` at the module's assumed configuration
                    (what ``update`` calls for τ_d)
 
+and the float fast paths a per-step caller can use instead (same numbers to round-off):
+``TaskReference.at_lists`` and ``ConstraintFunction.jacobian_float``.
+
 The samples follow the reference (link angle q_d(t) plus a small deterministic wiggle, motor
 angle N (q + 1.7 mrad)), one per millisecond from t = 0. Timing is wall clock per call
 (``time.perf_counter_ns``): the box is shared, so the load average is printed too; compare
@@ -136,6 +139,18 @@ def bench_case(name: str, joint: str, warmup: int, steps: int) -> list[tuple[str
         constraint.jacobian(qv)
 
     rows.append(("J_phi (as update calls it)", *_stats(_time_calls(jac, warmup, steps))))
+
+    # The float fast paths a per-step caller can use instead (same numbers to round-off).
+    ref_lists = TaskReference(config)
+    rows.append(("reference at_lists (fast)", *_stats(_time_calls(
+        lambda k: ref_lists.at_lists(samples[k].stamp), warmup, steps))))
+
+    def jac_float(k: int) -> None:
+        qv = refs[k].q_d.tolist()
+        qv[i] = samples[k].link_angle
+        constraint.jacobian_float(qv)[i]
+
+    rows.append(("J_phi float (fast)", *_stats(_time_calls(jac_float, warmup, steps))))
     return rows
 
 

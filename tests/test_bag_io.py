@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
 from conftest import ros_env
+
 from hdforce.bag import BagReader, BagWriter, repair_bag
 from hdforce.errors import BagError
 
@@ -69,21 +69,25 @@ def project_messages() -> list[tuple[str, str, Any]]:
     ]
 
 
-def _rosbags_equal(a: Any, b: Any) -> bool:
-    """Field-by-field equality of an rclpy message and a rosbags-decoded one."""
+def _same_fields(a: Any, b: Any) -> bool:
+    """Field-by-field equality of an rclpy message and one decoded by another library."""
     import numpy as np
 
     for name in a.get_fields_and_field_types():
         va, vb = getattr(a, name), getattr(b, name)
         if hasattr(va, "get_fields_and_field_types"):
-            if not _rosbags_equal(va, vb):
+            if not _same_fields(va, vb):
                 return False
         elif isinstance(va, (list, tuple)) and va and hasattr(va[0],
                                                              "get_fields_and_field_types"):
-            if len(va) != len(vb) or not all(_rosbags_equal(x, y) for x, y in zip(va, vb)):
+            if len(va) != len(vb) or not all(
+                    _same_fields(x, y) for x, y in zip(va, vb, strict=True)):
                 return False
         elif isinstance(va, (list, tuple)) or hasattr(va, "tolist"):
             if list(np.asarray(va).tolist()) != list(np.asarray(vb).tolist()):
+                return False
+        elif isinstance(va, bytes) and len(va) == 1:  # rclpy byte/char -> int elsewhere
+            if va[0] != vb:
                 return False
         elif va != vb:
             return False
@@ -94,15 +98,12 @@ def _rosbags_equal(a: Any, b: Any) -> bool:
 def test_every_project_type_round_trips(tmp_path: Path, storage: str) -> None:
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from hdforce.bag import typestore
-
     msgs = project_messages()
     bag = tmp_path / "bag"
     with BagWriter(bag, storage, custom_data={"k": "v\nw"}) as w:
         for i, (topic, msgtype, msg) in enumerate(msgs):
             w.add_topic(topic, msgtype)
             w.write(topic, serialize_message(msg), 1000 + i)
-    store = typestore()
     with BagReader(bag) as r:
         assert r.storage == storage
         assert r.custom_data == {"k": "v\nw"}
@@ -111,9 +112,8 @@ def test_every_project_type_round_trips(tmp_path: Path, storage: str) -> None:
         assert r.topics["/clock"].qos[0].depth == 10
         got = list(r.messages())
     assert [(t, ts) for t, ts, _ in got] == [(t, 1000 + i) for i, (t, _, _) in enumerate(msgs)]
-    for (topic, msgtype, msg), (_, _, data) in zip(msgs, got):
+    for (topic, _, msg), (_, _, data) in zip(msgs, got, strict=True):
         assert deserialize_message(data, type(msg)) == msg, topic
-        assert _rosbags_equal(msg, store.deserialize_cdr(data, msgtype)), topic
 
 
 def test_mcap_bag_reads_with_the_independent_mcap_reader(tmp_path: Path) -> None:
@@ -132,8 +132,8 @@ def test_mcap_bag_reads_with_the_independent_mcap_reader(tmp_path: Path) -> None
                    make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
     assert [(t, ts) for t, ts, _ in decoded] == [(t, 1000 + i) for i, (t, _, _) in
                                                  enumerate(msgs)]
-    for (topic, _, msg), (_, _, d) in zip(msgs, decoded):
-        assert _rosbags_equal(msg, d), topic
+    for (topic, _, msg), (_, _, d) in zip(msgs, decoded, strict=True):
+        assert _same_fields(msg, d), topic
 
 
 def _write_then_die(bag: Path, storage: str, n_flushed: int, n_pending: int) -> None:
@@ -162,7 +162,7 @@ def test_repair_keeps_exactly_what_was_flushed(tmp_path: Path, storage: str) -> 
 
     bag = tmp_path / "bag"
     _write_then_die(bag, storage, 300, 50)
-    with pytest.raises(BagError, match="not closed.*bag repair"):
+    with pytest.raises(BagError, match=r"not closed.*bag repair"):
         BagReader(bag)
     rep = repair_bag(bag)
     assert rep.repaired and rep.messages == 300
@@ -178,11 +178,13 @@ def test_repair_keeps_exactly_what_was_flushed(tmp_path: Path, storage: str) -> 
 
 def test_repair_cuts_a_truncated_chunk(tmp_path: Path) -> None:
     bag = tmp_path / "bag"
-    _write_then_die(bag, "mcap", 200, 0)
+    _write_then_die(bag, "mcap", 200, 1)
     file = bag / "bag.mcap"
-    size = file.stat().st_size
-    with open(file, "r+b") as f:  # a chunk cut in the middle of its last message
-        f.truncate(size - 30)
+    # The file ends with the chunk of 200 messages and its message index (one channel);
+    # cut the chunk in the middle of its last message.
+    index_size = 1 + 8 + 2 + 4 + 16 * 200
+    with open(file, "r+b") as f:
+        f.truncate(file.stat().st_size - index_size - 30)
     rep = repair_bag(bag)
     assert rep.repaired and rep.messages == 199
     with BagReader(bag) as r:

@@ -170,3 +170,38 @@ def test_constraint_torque_sign_and_baseline() -> None:
     assert c2.tau_free(0.5) == pytest.approx(2.0)
     assert c2.update(tau_hat=1.5, t=0.5) == pytest.approx(0.5)
     assert ConstraintTorqueEstimator(base, "joint1").update(0.0, 1.5) == pytest.approx(3.0)
+
+
+def _inverse_via_methods(c: Compliance, delta: float, tol: float = 1e-14) -> float:
+    """The Newton iteration of Compliance.torque_from_deflection written with the public
+    deflection()/compliance() methods (the form it had before its loop was inlined)."""
+    s = 1.0 if delta >= 0.0 else -1.0
+    target = abs(delta)
+    p = c.params
+    wg_max = 1.0 / (p.C_g * p.K_go * c.gear_ratio)
+    arg = p.C_f * p.K_fo * (target - wg_max)
+    tau = math.tan(arg) / p.C_f if arg > 0.0 else 0.0
+    for _ in range(100):
+        err = c.deflection(tau) - target
+        if abs(err) <= tol:
+            break
+        step = err / c.compliance(tau)
+        tau -= step
+        if abs(step) <= 1e-15 * max(1.0, abs(tau)):
+            break
+    return s * tau
+
+
+def test_inlined_inverse_is_bit_identical_to_the_method_form() -> None:
+    """The fast (inlined) inverse gives the very same floats as the method-based Newton."""
+    rng = np.random.default_rng(11)
+    for hd in (HD, replace(HD, C_f=0.03, C_g=0.5), replace(HD, K_go=40.0)):
+        c = Compliance(hd, N)
+        dmax = c.max_deflection()
+        deltas = np.concatenate([rng.uniform(-0.999, 0.999, 300) * dmax,
+                                 rng.uniform(-1e-3, 1e-3, 100) * dmax, [0.0, -0.0]])
+        for d in deltas:
+            assert c.torque_from_deflection(float(d)) == _inverse_via_methods(c, float(d))
+        assert c == Compliance(hd, N) and "_dmax" not in repr(c)
+    with pytest.raises(ValueError, match="outside"):
+        Compliance(HD, N).torque_from_deflection(Compliance(HD, N).max_deflection())

@@ -66,12 +66,14 @@ def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
 def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> None:
     cfg = _short("config/config_a.yaml", tmp_path)
     seen: dict[str, set[str]] = {}
+    errors: list[str] = []
 
     def probe(node: Any) -> None:
         for j in cfg.joint_names:
             try:
                 subs = node.get_subscriber_names_and_types_by_node(f"{j}_module", "/")
-            except Exception:  # the node may not be discovered yet
+            except Exception as exc:  # the node may not be discovered yet
+                errors.append(f"{j}: {type(exc).__name__}: {exc}")
                 continue
             if subs:
                 seen.setdefault(j, set()).update(name for name, _ in subs)
@@ -82,6 +84,20 @@ def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> N
     allowed_extra = {"/parameter_events", "/clock"}
     for j in cfg.joint_names:
         own = {f"/{j}/motor_encoder", f"/{j}/link_encoder"}
-        assert own <= seen[j], (j, seen.get(j))
+        assert own <= seen.get(j, set()), (j, seen.get(j), errors[-3:])
         assert seen[j] - own <= allowed_extra, (j, seen[j])
     assert np.isfinite(m["loop"]["real_time_factor"])
+
+
+def test_a_child_that_dies_ends_the_run_with_one_line(tmp_path: Path) -> None:
+    from hdforce.nodes.graph import RunError, RunOptions, run_graph
+
+    cfg = _short("config/config_b.yaml", tmp_path)
+    # a gains file that does not parse: every joint module exits 2 at configure
+    bad = tmp_path / "bad_gains.yaml"
+    bad.write_text("not: [a, gains, file\n")
+    with pytest.raises(RunError, match=r"exited with status 2 while starting"):
+        run_graph(RunOptions(config=cfg, duration=1.0, gains_file=bad, free_space=True,
+                             progress=False, log_dir=tmp_path / "logs", startup_timeout=30.0))
+    log = (tmp_path / "logs" / "joint1.log").read_text()
+    assert "hdforce-joint-module:" in log

@@ -188,3 +188,23 @@ def test_subscribes_to_its_own_encoders_only(ros_context: Any, baseline_file: Pa
     assert {"/joint1/motor_encoder", "/joint1/link_encoder"} <= topics
     node.destroy_node()
     bridge.node.destroy_node()
+
+
+def test_console_script_reads_a_params_file(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from conftest import ros_env
+
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "/**:\n  ros__parameters:\n    joint: joint9\n"
+        f"    config: {Path(CONFIG).resolve()}\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "hdforce.nodes.joint_module_main", "--ros-args",
+         "--params-file", str(params)], env=ros_env(), capture_output=True, text=True,
+        timeout=60)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert lines == [lines[0]] and "unknown joint 'joint9'" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -266,6 +266,9 @@ def test_float_constraint_paths_equal_the_numpy_paths(mountings: tuple[str, ...]
         np.testing.assert_allclose(J, phi.jacobian(q), atol=1e-12, rtol=0)
         np.testing.assert_allclose(phi.jacobian_float(ql), phi.jacobian(q), atol=1e-12, rtol=0)
         np.testing.assert_allclose(phi.hessian_float(ql), phi.hessian(q), atol=1e-12, rtol=0)
+        v = rng.uniform(-2.0, 2.0, n)
+        assert phi.hessian_quadratic_float(ql, v.tolist()) == pytest.approx(
+            float(v @ phi.hessian(q) @ v), abs=1e-12)
     if not phi.active:
         return
     # Newton on a reachable point: perturb a point on the surface, solve both ways

@@ -212,10 +212,16 @@ class BagWriter:
         self._last_flush = time.monotonic()
         if self._closed or not self._dirty:
             return
-        storage = self._writer.storage
+        storage: Any = self._writer.storage
         if self.storage == "mcap":
             if storage.chunk.msgs:
                 storage.close_chunk()
+            elif storage.chunk.bio.tell():
+                # Only schema and channel records pending: write them outside a chunk (valid
+                # mcap), so that a bag killed before its first message still names its topics.
+                storage.bio.write(storage.chunk.bio.getvalue())
+                storage.chunk.bio.seek(0)
+                storage.chunk.bio.truncate()
             storage.bio.flush()
         else:
             storage.conn.commit()
@@ -641,8 +647,9 @@ def repair_bag(path: Path | str, *, force: bool = False) -> RepairReport:
     _check_dir(path)
     if not force and bag_is_sound(path):
         with BagReader(path) as r:
-            n, k = r.message_count, len(r.topics)
-        return RepairReport(path, None, n, k, "the bag is sound; nothing to repair", False)
+            count, ntopics = r.message_count, len(r.topics)
+        return RepairReport(path, None, count, ntopics, "the bag is sound; nothing to repair",
+                            False)
     meta = path / "metadata.yaml"
     custom = _read_custom_data(meta) if meta.exists() else {}
     meta_topics = _read_topic_metadata(meta) if meta.exists() else {}

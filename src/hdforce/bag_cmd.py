@@ -112,8 +112,8 @@ class _RecordCommand:
             if not args.topics:
                 typed = run_topics(names)
         ros = _Ros()
-        rec = None
-        executor = None
+        rec: Any = None
+        executor: Any = None
         try:
             rec = Recorder(out, args.storage, typed, wanted=wanted,
                            discover_all=not args.topics, context=ros.ctx,

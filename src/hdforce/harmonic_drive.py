@@ -24,7 +24,7 @@ stays finite; the estimator instead saturates and flags (see :mod:`hdforce.estim
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from hdforce.config import HarmonicDriveParams
 
@@ -46,6 +46,23 @@ class Compliance:
 
     params: HarmonicDriveParams
     gear_ratio: float
+    # Derived constants of the per-sample inverse (set in __post_init__; not part of the
+    # value: equality, hashing and repr use params and gear_ratio only).
+    _CfKfo: float = field(init=False, repr=False, compare=False, default=0.0)
+    _CgKgo: float = field(init=False, repr=False, compare=False, default=0.0)
+    _KgoNN: float = field(init=False, repr=False, compare=False, default=0.0)
+    _wg_max: float = field(init=False, repr=False, compare=False, default=0.0)
+    _dmax: float = field(init=False, repr=False, compare=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        p = self.params
+        n = self.gear_ratio
+        # the same products, in the same order, as the per-call formulas below
+        object.__setattr__(self, "_CfKfo", p.C_f * p.K_fo)
+        object.__setattr__(self, "_CgKgo", p.C_g * p.K_go)
+        object.__setattr__(self, "_KgoNN", p.K_go * n * n)
+        object.__setattr__(self, "_wg_max", 1.0 / (p.C_g * p.K_go * n))
+        object.__setattr__(self, "_dmax", self.max_deflection())
 
     @property
     def tau_model_limit(self) -> float:
@@ -93,25 +110,37 @@ class Compliance:
         """
         if not math.isfinite(delta):
             raise ValueError(f"deflection must be finite, got {delta}")
-        dmax = self.max_deflection()
-        if abs(delta) >= dmax:
+        if abs(delta) >= self._dmax:
             raise ValueError(f"deflection {delta:.6g} rad is outside the compliance law's "
-                             f"range (|delta| < {dmax:.6g} rad)")
+                             f"range (|delta| < {self._dmax:.6g} rad)")
         s = 1.0 if delta >= 0.0 else -1.0
         target = abs(delta)
         p = self.params
         n = self.gear_ratio
+        C_f = p.C_f
+        C_g = p.C_g
+        K_fo = p.K_fo
+        CfKfo = self._CfKfo
+        CgKgo = self._CgKgo
+        KgoNN = self._KgoNN
+        atan = math.atan
+        exp = math.exp
+        copysign = math.copysign
         # A lower bound of the root: the flexspline alone with the wave generator at its
         # largest torsion. delta(tau) is concave for tau > 0, so Newton from below never
         # overshoots the root and converges monotonically.
-        wg_max = 1.0 / (p.C_g * p.K_go * n)
-        arg = p.C_f * p.K_fo * (target - wg_max)
-        tau = math.tan(arg) / p.C_f if arg > 0.0 else 0.0
+        arg = CfKfo * (target - self._wg_max)
+        tau = math.tan(arg) / C_f if arg > 0.0 else 0.0
+        # Newton on deflection(tau) = target; the loop body is deflection() and compliance()
+        # written out (same operations, bit-identical), without the per-call overhead.
         for _ in range(100):
-            err = self.deflection(tau) - target
+            tau_g = tau / n
+            err = (atan(C_f * tau) / CfKfo
+                   + copysign(1.0 - exp(-C_g * abs(tau_g)), tau_g) / CgKgo / n) - target
             if abs(err) <= tol:
                 break
-            step = err / self.compliance(tau)
+            cf_tau = C_f * tau
+            step = err / (1.0 / (K_fo * (1.0 + cf_tau ** 2)) + exp(-C_g * abs(tau) / n) / KgoNN)
             tau -= step
             if abs(step) <= 1e-15 * max(1.0, abs(tau)):
                 break

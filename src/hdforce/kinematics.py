@@ -70,21 +70,21 @@ class PlanarChain:
             S[i, i] = 1.0
         # q_i = r_i (serial) or sum_{j<=i} r_j (base); theta = L r with L lower ones.
         L = np.tril(np.ones((n, n)))
-        self.S = S
-        self.T = np.linalg.solve(S, L)
-        self.T_inv = np.linalg.inv(self.T)
+        self.S: FloatArray = S
+        self.T: FloatArray = np.asarray(np.linalg.solve(S, L), dtype=np.float64)
+        self.T_inv: FloatArray = np.asarray(np.linalg.inv(self.T), dtype=np.float64)
 
     def absolute_angles(self, q: FloatArray) -> FloatArray:
         """Absolute link angles (rad) from module angles ``q`` (n,)."""
-        return self.S @ np.asarray(q, dtype=float)
+        return np.asarray(self.S @ np.asarray(q, dtype=float))
 
     def module_from_relative(self, r: FloatArray) -> FloatArray:
         """Module angles (or velocities) from relative joint angles ``r`` (n,)."""
-        return self.T @ np.asarray(r, dtype=float)
+        return np.asarray(self.T @ np.asarray(r, dtype=float))
 
     def relative_from_module(self, q: FloatArray) -> FloatArray:
         """Relative joint angles (or velocities) from module angles ``q`` (n,)."""
-        return self.T_inv @ np.asarray(q, dtype=float)
+        return np.asarray(self.T_inv @ np.asarray(q, dtype=float))
 
     def module_torques_from_relative(self, tau_r: FloatArray) -> FloatArray:
         """Generalized forces in module coordinates from those on the relative angles.
@@ -392,6 +392,45 @@ class ConstraintFunction:
             j = self.joint_index
             H0[j][j] = -self._coefficient * math.cos(q[j])
         return H0
+
+    def hessian_quadratic_float(self, q: Sequence[float], v: Sequence[float]) -> float:
+        """``vᵀ (d²Φ/dq²) v`` at ``q`` (n floats each; rad, rad/s → m/s² for line and
+        circle) without forming the Hessian: the curvature term of Φ̈ along ``q̇ = v``.
+
+        With ω = S v (the links' angular rates): line ``-Σ_k ω_k² n·l_k(cos θ_k, sin θ_k)``;
+        circle ``|ṗ|²/ρ - (u·ṗ)²/ρ - Σ_k ω_k² u·l_k(cos θ_k, sin θ_k)`` with ``ṗ = Jp v``;
+        joint_cosine ``-coefficient cos(q_j) v_j²``. Equal to ``v @ hessian(q) @ v`` to
+        round-off.
+        """
+        kind = self.params.type
+        if kind == "line" or kind == "circle":
+            lc, ls, px, py = self._end_effector_terms(q)
+            if kind == "line":
+                ux, uy = self._normal
+            else:
+                dx = px - self._center[0]
+                dy = py - self._center[1]
+                rho = math.sqrt(dx * dx + dy * dy)
+                ux = dx / rho
+                uy = dy / rho
+            base = self._base
+            w = 0.0                    # ω_k, the running sum of v like θ_k of q
+            curv = 0.0
+            vx = 0.0                   # ṗ = Σ_k ω_k l_k (-sin θ_k, cos θ_k)
+            vy = 0.0
+            for k in range(self.n):
+                w = v[k] if base[k] else w + v[k]
+                curv -= w * w * (ux * lc[k] + uy * ls[k])
+                vx -= w * ls[k]
+                vy += w * lc[k]
+            if kind == "circle":
+                along = ux * vx + uy * vy
+                curv += (vx * vx + vy * vy - along * along) / rho
+            return curv
+        if kind == "joint_cosine":
+            j = self.joint_index
+            return -self._coefficient * math.cos(q[j]) * v[j] * v[j]
+        return 0.0
 
     def solve_for_float(self, index: int, q: Sequence[float], tol: float = 1e-13
                         ) -> list[float]:

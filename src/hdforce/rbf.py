@@ -219,7 +219,14 @@ class AdaptiveRbfNetwork:
             self._w[j] = 0.0
 
     def output(self, x: list[float]) -> float:
-        """Ŵᵀ Φ(x) (eqs. 30, 34, 35) for one input of d floats."""
+        """Ŵᵀ Φ(x) (eqs. 30, 34, 35) for one input of d floats.
+
+        With all-zero weights (a network with rate 0 stays there) the output is 0.0 without
+        evaluating Φ: exactly the weighted sum for a finite input; for a non-finite one,
+        where Φ would be NaN, it is 0.0 rather than NaN.
+        """
+        if not any(self._w):
+            return 0.0
         return float(sum(map(mul, self._w, self._basis(x))))
 
     def _basis(self, x: Sequence[float]) -> list[float]:
@@ -246,7 +253,7 @@ class AdaptiveRbfNetwork:
         decay = max(0.0, 1.0 - self.sigma * dt)  # the leakage never overshoots zero
         k = dt * self.rate * gain
         if k == 0.0:  # e.g. a network with rate 0: only the leakage acts (no basis needed)
-            if decay != 1.0:
+            if decay != 1.0 and any(self._w):
                 self._w[:] = [decay * wj for wj in self._w]
             return
         phi = self._basis(x)
@@ -356,6 +363,8 @@ class RbfCompensator:
         self._xf = [0.0, 0.0]
         self._xg = [0.0]
         self._xh = [0.0] * self.h.d
+        self._load_key: tuple[float, ...] = ()      # inputs of the last _load, its result
+        self._load_ok = False
 
     @property
     def h_dim(self) -> int:
@@ -373,22 +382,31 @@ class RbfCompensator:
         self.g_clipped = False
 
     def _load(self, q: float, qdot: float, x_e_abs: ArrayLike) -> bool:
-        """Fill the network inputs; False when any input is not finite."""
-        self._xf[0] = q
-        self._xf[1] = qdot
-        self._xg[0] = q
+        """Fill the network inputs; False when any input is not finite.
+
+        :meth:`adapt` right after :meth:`outputs` loads the same inputs: the last call's
+        result is kept and reused when the values are equal.
+        """
         if isinstance(x_e_abs, np.ndarray) and x_e_abs.ndim == 1:
             vals = x_e_abs.tolist()
         elif isinstance(x_e_abs, (list, tuple)):
             vals = x_e_abs
         else:
             vals = np.asarray(x_e_abs, dtype=np.float64).reshape(-1).tolist()
+        key = (q, qdot, *vals)
+        if key == self._load_key:
+            return self._load_ok
         if len(vals) != len(self._xh):
             raise ValueError(f"|x_e| must have {len(self._xh)} entries, got {len(vals)}")
         isfinite = math.isfinite
+        self._xf = [q, qdot]
+        self._xg = [q]
         xh = [abs(float(v)) for v in vals]
         self._xh = xh
-        return isfinite(q) and isfinite(qdot) and all(map(isfinite, xh))
+        ok = isfinite(q) and isfinite(qdot) and all(map(isfinite, xh))
+        self._load_key = key
+        self._load_ok = ok
+        return ok
 
     def _clip_g(self, g: float) -> float:
         if g < self.g_min:

@@ -12,7 +12,8 @@ Signals (``config.task.references[joint]``, :class:`~hdforce.config.Signal`)
 ``on_constraint``
     The angle of that module which puts the arm on the constraint Φ(q) = 0 given the other
     modules' references (eq. 76 for config a). Solved by Newton
-    (:meth:`~hdforce.kinematics.ConstraintFunction.solve_for`, |Φ| < 1e-13) started from the
+    (:meth:`~hdforce.kinematics.ConstraintFunction.solve_for_jacobian_float`, the plain-float
+    form of :meth:`~hdforce.kinematics.ConstraintFunction.solve_for`, |Φ| < 1e-13) started from the
     previous call's solution (advanced by its second-order Taylor step when the previous
     call is less than 0.1 s away), or from the module's initial angle
     ``config.initial.q[joint]`` on the first call and after :meth:`TaskReference.reset`:
@@ -28,6 +29,13 @@ Signals (``config.task.references[joint]``, :class:`~hdforce.config.Signal`)
     For a ``joint_cosine`` constraint on that module (config b, eq. 79) the value is the fixed
     angle ``±arccos(-offset/coefficient) + 2πk`` nearest the initial angle, with zero
     derivatives.
+
+Per-step path
+-------------
+:meth:`TaskReference.at_lists` computes everything in plain Python floats (numpy's per-call
+overhead dominates at n = 2..3 modules) and returns lists (:class:`ReferenceLists`);
+:meth:`TaskReference.at` is the same numbers as arrays (:class:`ReferencePoint`), for the
+vectorized and API uses. A control loop at 1 kHz should call ``at_lists``.
 
 Smooth start (``task.smooth_start`` = T > 0)
 ----------------------------------------------
@@ -316,14 +324,7 @@ class TaskReference:
                     J_qd += J[j] * qd[j]
                     J_qdd += J[j] * qdd[j]
                 qd[k] = -J_qd / Jk
-                H = self.constraint.hessian_float(q)
-                curv = 0.0                                   # q̇ᵀ H q̇
-                for a_ in range(n):
-                    Ha = H[a_]
-                    row = 0.0
-                    for b_ in range(n):
-                        row += Ha[b_] * qd[b_]
-                    curv += qd[a_] * row
+                curv = self.constraint.hessian_quadratic_float(q, qd)   # q̇ᵀ H q̇
                 qdd[k] = -(J_qdd + curv) / Jk
                 self._last_t = t
                 self._last_rate = qd[k]

@@ -244,6 +244,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                     raise RunError(f"the joint modules did not come up within "
                                    f"{opts.startup_timeout:g} s")
                 executor.spin_once(timeout_sec=0.05)
+            if opts.probe is not None:
+                opts.probe(monitor)
             out = open(log_dir / "sim_bridge.log", "wb") if log_dir else subprocess.DEVNULL
             if log_dir:
                 logs.append(out)

@@ -45,6 +45,8 @@ from hdforce.gains import gains_for, load_gains
 from hdforce.nodes.common import (
     CONTROL_QOS,
     NS_PER_S,
+    QUIET_PUBLISHER,
+    QUIET_SUBSCRIPTION,
     effort_command_topic,
     effort_message,
     link_encoder_topic,
@@ -169,14 +171,17 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._tele_every = int(self.get_parameter("telemetry_decimation").value)
         self._subs = [
             self.create_subscription(JointState, motor_encoder_topic(joint), self._on_motor,
-                                     CONTROL_QOS),
+                                     CONTROL_QOS, event_callbacks=QUIET_SUBSCRIPTION),
             self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
-                                     CONTROL_QOS),
+                                     CONTROL_QOS, event_callbacks=QUIET_SUBSCRIPTION),
         ]
+        # No default QoS event handlers: they sit in every wait set and cost a third of the
+        # executor's time at 1 kHz (measured by the bridge's author).
         self._cmd_pub = self.create_lifecycle_publisher(
-            JointState, effort_command_topic(joint), CONTROL_QOS)
+            JointState, effort_command_topic(joint), CONTROL_QOS,
+            event_callbacks=QUIET_PUBLISHER)
         self._tele_pub = self.create_lifecycle_publisher(
-            JointState, telemetry_topic(joint), CONTROL_QOS)
+            JointState, telemetry_topic(joint), CONTROL_QOS, event_callbacks=QUIET_PUBLISHER)
         tele = JointState()
         tele.name = list(ModuleTelemetry.field_names())
         self._tele_msg = tele

@@ -1,9 +1,10 @@
 """The recorder node: raw subscriptions written to a crash-safe rosbag2 bag.
 
 :class:`Recorder` subscribes with ``raw=True`` (the CDR bytes as they came off the wire, which
-is what a rosbag2 file stores) and writes every message, stamped with its receive time (ns
-since the epoch, as rosbag2 does), through :class:`hdforce.bag.BagWriter` (flushed by time, so
-that a SIGKILL loses at most the last flush interval). Topics are given with their type
+is what a rosbag2 file stores) and writes every message, stamped with the middleware's
+reception time (ns since the epoch, as rosbag2 does), through :class:`hdforce.bag.BagWriter`
+(flushed by time, so that a SIGKILL loses at most the last flush interval). Topics are given
+with their type
 (subscribed at once, before any publisher exists: no message of a run is missed), named only
 (subscribed as soon as discovery shows them), or discovered (every topic of the graph except
 ``/rosout`` and ``/parameter_events``). Each topic is recorded with the QoS its publishers
@@ -11,7 +12,8 @@ offer (the project's QoS when no publisher is known yet).
 
 Subscriptions are reliable when every known publisher is, keep last ``depth`` (default 1000:
 one second of a 1 kHz topic waits in the middleware while the executor is busy), and have no
-QoS event handlers (fewer entities in the executor's wait set).
+QoS event handlers (fewer entities in the executor's wait set). A subscription's callback takes
+everything queued on its topic at once instead of one message per executor round.
 """
 
 from __future__ import annotations
@@ -230,13 +232,10 @@ class Recorder(Node):  # type: ignore[misc]
         if self.writer is not None:
             self.writer.add_topic(topic, msgtype, qos)
 
-        def callback(data: bytes, topic: str = topic) -> None:
-            self._on_raw(topic, data)
-
         try:
             sub = self.create_subscription(
-                cls, topic, callback, _subscription_qos(offered, self.depth), raw=True,
-                event_callbacks=common.QUIET_SUBSCRIPTION)
+                cls, topic, self._callback(topic, cls), _subscription_qos(offered, self.depth),
+                raw=True, event_callbacks=common.QUIET_SUBSCRIPTION)
         except Exception as exc:  # rclpy: invalid topic name, ...
             raise BagError(f"cannot subscribe to {topic!r}: "
                            f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
@@ -271,8 +270,25 @@ class Recorder(Node):  # type: ignore[misc]
 
     # -- messages
 
-    def _on_raw(self, topic: str, data: bytes) -> None:
-        now = time.time_ns()
+    def _callback(self, topic: str, cls: Any) -> Callable[[bytes, Any], None]:
+        def callback(data: bytes, info: Any) -> None:
+            # The executor hands over one message per wake-up and subscription; take what
+            # else is queued right here (~6 us a take, against ~100 us an executor round).
+            self._on_raw(topic, data, info)
+            handle = self._subs[topic].handle
+            while True:
+                with handle:
+                    taken = handle.take_message(cls, True)
+                if taken is None:
+                    return
+                self._on_raw(topic, taken[0], taken[1])
+        return callback
+
+    def _on_raw(self, topic: str, data: bytes, info: Any) -> None:
+        try:
+            now = int(info["received_timestamp"]) or time.time_ns()
+        except (TypeError, KeyError, ValueError):
+            now = time.time_ns()
         if self.writer is not None:
             self.writer.write(topic, data, now)
         self.messages += 1
