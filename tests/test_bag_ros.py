@@ -4,7 +4,7 @@
   comes back identical (rclpy and, independently, rosbags' typestore decode the wire bytes),
   with the publisher's QoS;
 * a real ``hdforce record`` process is killed with SIGKILL while a publisher streams numbered
-  messages: ``hdforce bag repair`` gives a bag with a gap-free prefix that holds every message
+  messages: ``hdforce bag repair`` gives a bag with a gap-free run that holds every message
   published more than one second before the kill, and the independent ``mcap`` reader decodes
   it message for message like rosbags;
 * ``replay_bag`` publishes a bag at its pace (optionally driving /clock) into a live subscriber;
@@ -153,12 +153,15 @@ def test_sigkilled_recorder_loses_at_most_the_last_second(
         assert topic in r.topics
         rows = list(r.messages())
     seqs = [deserialize_message(d, JointState).header.stamp.nanosec for _, _, d in rows]
-    # Reliable delivery: a gap-free prefix of what was published ...
-    assert seqs == list(range(len(seqs)))
-    # ... holding every message published more than 1 s before the kill.
     assert kill_wall is not None
-    lost = published[len(seqs):]
-    assert not lost or lost[0] > kill_wall - 1.0, (len(seqs), len(published))
+    # Reliable delivery: a gap-free run of what was published. (A volatile reader may miss
+    # the very first samples while it matches the new writer: the run starts within 0.5 s.)
+    first = seqs[0] if seqs else 0
+    assert seqs == list(range(first, first + len(seqs)))
+    assert not seqs or published[first] - published[0] < 0.5
+    # The kill lost at most what was published in the last second before it.
+    lost = published[first + len(seqs):]
+    assert not lost or lost[0] > kill_wall - 1.0, (first, len(seqs), len(published))
     if storage == "mcap":
         independent = _mcap_messages(bag / "bag.mcap")
         assert [(t, ts) for t, ts, _ in independent] == [(t, ts) for t, ts, _ in rows]

@@ -43,7 +43,7 @@ from hdforce.estimator import TorqueEstimator
 from hdforce.gains import Gains
 from hdforce.kinematics import ConstraintFunction
 from hdforce.rbf import RbfCompensator
-from hdforce.reference import ReferencePoint, TaskReference
+from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
 
 FloatArray = NDArray[np.float64]
 
@@ -166,16 +166,26 @@ class LocalNominalModel:
         self._q = [0.0] * n
         self._qd = [0.0] * n
 
-    def terms(self, q_i: float, qdot_i: float, ref: ReferencePoint) -> tuple[float, float]:
-        """(M_i0 in kg·m², nominal torque demand bias_i + F_i0 in N·m) at this state."""
+    def terms(self, q_i: float, qdot_i: float, ref: ReferencePoint | ReferenceLists
+              ) -> tuple[float, float]:
+        """(M_i0 in kg·m², nominal torque demand bias_i + F_i0 in N·m) at this state.
+
+        ``ref`` is :meth:`TaskReference.at` (arrays) or :meth:`TaskReference.at_lists`.
+        """
         i = self.index
         qv = self._q
         qdv = self._qd
-        qv[:] = ref.q_d.tolist()
-        qdv[:] = ref.qdot_d.tolist()
+        if isinstance(ref, ReferenceLists):
+            qv[:] = ref.q_d
+            qdv[:] = ref.qdot_d
+            qddv = ref.qddot_d
+        else:
+            qv[:] = ref.q_d.tolist()
+            qdv[:] = ref.qdot_d.tolist()
+            qddv = ref.qddot_d.tolist()
         qv[i] = q_i
         qdv[i] = qdot_i
-        M_ii, rest = self.dynamics.row(i, qv, qdv, ref.qddot_d.tolist())
+        M_ii, rest = self.dynamics.row(i, qv, qdv, qddv)
         friction = self.viscous * qdot_i + self.coulomb * math.tanh(qdot_i / self.v_scale)
         return M_ii, rest + friction
 
@@ -243,11 +253,16 @@ class JointModuleLaw:
         self._Bd = np.zeros((self.nc, nx))
         self._A_c = A_c.copy()
         self._B_c = B_c.copy()
+        # Plain-float copies for the per-step path (nc = 3: numpy overhead dominates).
+        self._C_c_l: list[float] = self.C_c.tolist()
+        self._D_c_l: list[float] = self.D_c.tolist()
+        self._s_x: list[float] = self._s_row[:3].tolist()
+        self._s_xc: list[float] = self._s_row[3:].tolist()
+        self._Ad_l: list[list[float]] = self._Ad.tolist()
+        self._Bd_l: list[list[float]] = self._Bd.tolist()
         # State, allocated once.
         self.x_c = np.zeros(self.nc)
         self._x = np.zeros(3)
-        self._x_e = np.zeros(3 + self.nc)
-        self._abs_x = np.zeros(3)
         self.e_int = 0.0
         self.z_tau = 0.0
         self.last_motor_torque = 0.0
@@ -276,6 +291,8 @@ class JointModuleLaw:
         E = scipy.linalg.expm(big)
         self._Ad = E[:n, :n].copy()
         self._Bd = E[:n, n:].copy()
+        self._Ad_l = self._Ad.tolist()
+        self._Bd_l = self._Bd.tolist()
         self._dt_cache = dt
 
     def update(self, sample: ModuleSample, dt: float) -> ModuleCommand:
@@ -299,24 +316,26 @@ class JointModuleLaw:
         # Torque estimate (eq. 14) with the command in force while the sample was taken.
         est = self.estimator.estimate(sample.motor_angle, q, self.last_motor_torque)
         tau_hat = est.tau
-        ref = self.reference.at(t)
-        q_d = float(ref.q_d[i])
-        qdot_d = float(ref.qdot_d[i])
-        qddot_d = float(ref.qddot_d[i])
+        ref = self.reference.at_lists(t)
+        q_d = ref.q_d[i]
+        qdot_d = ref.qdot_d[i]
+        qddot_d = ref.qddot_d[i]
         e = q - q_d
         e_dot = qdot - qdot_d
-        x = self._x
-        x[0] = self.e_int
-        x[1] = e
-        x[2] = e_dot
+        e_int = self.e_int
+        x_c = self.x_c.tolist()
         # Dynamic output feedback (eq. 45, first line): v = C_c x_c + D_c ȳ, ȳ = x.
-        v = float(self.C_c @ self.x_c + self.D_c @ x)
+        C_c = self._C_c_l
+        D_c = self._D_c_l
+        v = D_c[0] * e_int + D_c[1] * e + D_c[2] * e_dot
+        for j in range(self.nc):
+            v += C_c[j] * x_c[j]
         # Nominal model and RBF compensation (eqs. 30, 34, 35).
         M0, demand = self.nominal.terms(q, qdot, ref)
         g0 = 1.0 / M0
         f0 = -demand / M0
-        np.abs(x, out=self._abs_x)
-        rbf = self.rbf.outputs(q, qdot, self._abs_x)
+        abs_x = [abs(e_int), abs(e), abs(e_dot)]
+        rbf = self.rbf.outputs(q, qdot, abs_x)
         f_hat = f0 + rbf.f_hat
         g_hat = g0 * rbf.g_hat
         h_hat = rbf.h_hat
@@ -327,8 +346,9 @@ class JointModuleLaw:
         tau_c_hat = 0.0
         e_tau = 0.0
         if self.force_control and self.baseline is not None:
-            ref_q = self._nominal_q(q, ref)
-            tau_d = float(self.constraint.jacobian(ref_q)[i]) * f_d
+            ref_q = list(ref.q_d)          # own angle, the others' references
+            ref_q[i] = q
+            tau_d = self.constraint.jacobian_float(ref_q)[i] * f_d
             tau_c_hat = self.baseline.at(self.baseline_index, t) - tau_hat
             e_tau = tau_c_hat - tau_d          # eq. 46
         if self.law == "project":
@@ -351,29 +371,36 @@ class JointModuleLaw:
         if saturated:
             tau_m = math.copysign(self.torque_limit, tau_m)
         # State updates (held over dt).
-        xe = self._x_e
-        xe[:3] = x
-        xe[3:] = self.x_c
-        s = float(self._s_row @ xe)            # B_eᵀ P₁ x_e (eqs. 41-44, corrected)
-        self.rbf.adapt(s, q, qdot, self._abs_x, g0 * (u + tau_c_hat), dt)
-        self.x_c = self._Ad @ self.x_c + self._Bd @ x
-        self.e_int += e * dt
+        s_x = self._s_x
+        s_xc = self._s_xc
+        s = s_x[0] * e_int + s_x[1] * e + s_x[2] * e_dot     # B_eᵀ P₁ x_e (eqs. 41-44)
+        for j in range(self.nc):
+            s += s_xc[j] * x_c[j]
+        self.rbf.adapt(s, q, qdot, abs_x, g0 * (u + tau_c_hat), dt)
+        Ad = self._Ad_l
+        Bd = self._Bd_l
+        xc_new = self.x_c
+        for r in range(self.nc):
+            Ar = Ad[r]
+            Br = Bd[r]
+            acc = Br[0] * e_int + Br[1] * e + Br[2] * e_dot
+            for j in range(self.nc):
+                acc += Ar[j] * x_c[j]
+            xc_new[r] = acc
+        self._x[0] = e_int
+        self._x[1] = e
+        self._x[2] = e_dot
+        self.e_int = e_int + e * dt
         if self.force_control and not saturated:
             self.z_tau += self.k_tau * e_tau * dt
         self.last_motor_torque = tau_m
         self.steps += 1
         tele = ModuleTelemetry(
             tau_hat=tau_hat, tau_c_hat=tau_c_hat, tau_d=tau_d, f_d=f_d, q_d=q_d,
-            qdot_d=qdot_d, qddot_d=qddot_d, e=e, e_int=x[0], e_dot=e_dot, v=v, f_hat=f_hat,
+            qdot_d=qdot_d, qddot_d=qddot_d, e=e, e_int=e_int, e_dot=e_dot, v=v, f_hat=f_hat,
             g_hat=g_hat, h_hat=h_hat, omega_hat=omega_hat, z_tau=self.z_tau, u=u,
             motor_torque=tau_m, saturated=1.0 if saturated else 0.0,
             estimate_flag=1.0 if est.flagged else 0.0)
         cmd = ModuleCommand(stamp=t, motor_torque=tau_m, telemetry=tele)
         self.last_command = cmd
         return cmd
-
-    def _nominal_q(self, q_i: float, ref: ReferencePoint) -> FloatArray:
-        """The configuration the module assumes: its own angle, the others' references."""
-        qv = np.array(ref.q_d, dtype=float)
-        qv[self.index] = q_i
-        return qv

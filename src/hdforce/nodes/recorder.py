@@ -8,7 +8,9 @@ with their type
 (subscribed at once, before any publisher exists: no message of a run is missed), named only
 (subscribed as soon as discovery shows them), or discovered (every topic of the graph except
 ``/rosout`` and ``/parameter_events``). Each topic is recorded with the QoS its publishers
-offer (the project's QoS when no publisher is known yet).
+offer (the project's QoS when no publisher is known yet). A volatile subscription matched
+after its publisher started may miss the first samples (DDS late joiner): give the
+recorder its topics before the graph starts.
 
 Subscriptions are reliable when every known publisher is, keep last ``depth`` (default 1000:
 one second of a 1 kHz topic waits in the middleware while the executor is busy), and have no
@@ -233,8 +235,9 @@ class Recorder(Node):  # type: ignore[misc]
             self.writer.add_topic(topic, msgtype, qos)
 
         try:
+            callback: Any = self._callback(topic, cls)  # (data, message info)
             sub = self.create_subscription(
-                cls, topic, self._callback(topic, cls), _subscription_qos(offered, self.depth),
+                cls, topic, callback, _subscription_qos(offered, self.depth),
                 raw=True, event_callbacks=common.QUIET_SUBSCRIPTION)
         except Exception as exc:  # rclpy: invalid topic name, ...
             raise BagError(f"cannot subscribe to {topic!r}: "
