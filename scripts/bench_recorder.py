@@ -9,7 +9,12 @@ back. Printed: the publisher's achieved tick rate, messages published, recorded,
 topic when any), and messages per second recorded.
 
     python scripts/bench_recorder.py [--modules 6] [--rate 1000] [--duration 10]
-                                     [--storage mcap|sqlite3]
+                                     [--storage mcap|sqlite3] [--depth 10]
+
+The publishers use the project's QoS (reliable, keep last 10) unless ``--depth`` is given: a
+reliable keep-last writer drops what its reader has not acknowledged when ``depth`` newer
+samples follow, so a recorder process starved of CPU for more than ``depth`` periods loses
+messages whatever its own queue depth.
 """
 
 from __future__ import annotations
@@ -33,12 +38,16 @@ from hdforce.nodes import common
 from hdforce.nodes.recorder import message_class, run_topics
 
 names = [f"joint{i + 1}" for i in range(int(sys.argv[1]))]
-rate, duration = float(sys.argv[2]), float(sys.argv[3])
+rate, duration, depth = float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 common.ensure_local_discovery()
 ctx = Context(); rclpy.init(context=ctx)
 node = Node("bench_graph", context=ctx)
 topics = run_topics(names)
-pubs = {t: node.create_publisher(message_class(ty), t, common.CONTROL_QOS,
+from rclpy.qos import QoSProfile
+qos = common.CONTROL_QOS if depth == 10 else QoSProfile(
+    reliability=common.CONTROL_QOS.reliability, history=common.CONTROL_QOS.history,
+    depth=depth, durability=common.CONTROL_QOS.durability)
+pubs = {t: node.create_publisher(message_class(ty), t, qos,
                                  event_callbacks=common.QUIET_PUBLISHER) for t, ty in topics}
 fields = ModuleTelemetry.field_names()
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -112,6 +121,8 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1000.0, help="ticks per second")
     ap.add_argument("--duration", type=float, default=10.0, help="wall seconds of publishing")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    ap.add_argument("--depth", type=int, default=10,
+                    help="publisher history depth (10: the project's CONTROL_QOS)")
     args = ap.parse_args()
 
     from hdforce.bag import BagReader
@@ -130,7 +141,8 @@ def main() -> int:
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             pub = subprocess.run([sys.executable, "-c", PUBLISHER, str(args.modules),
-                                  repr(args.rate), repr(args.duration)], env=env,
+                                  repr(args.rate), repr(args.duration), str(args.depth)],
+                                 env=env,
                                  capture_output=True, text=True, timeout=args.duration + 120)
             rec.send_signal(signal.SIGINT)
             out, _ = rec.communicate(timeout=60)
@@ -163,7 +175,7 @@ def main() -> int:
     total_rec = sum(len(v) for v in recorded.values())
     elapsed = info["elapsed"]
     print(f"{args.modules}-module robot, {len(topics)} topics, {args.storage}, "
-          f"{args.duration:g} s at {args.rate:g} Hz")
+          f"{args.duration:g} s at {args.rate:g} Hz, publisher depth {args.depth}")
     print(f"publisher: {info['ticks']} ticks in {elapsed:.2f} s = "
           f"{info['ticks'] / elapsed:.0f} ticks/s ({info['behind']} ticks > 1 period late)")
     print(f"published {total_pub} messages ({total_pub / elapsed:.0f} msg/s)")
@@ -172,7 +184,11 @@ def main() -> int:
           f"{size / 1e6:.1f} MB")
     for t in topics:
         if len(recorded[t]) != published[t]:
-            print(f"  {t}: published {published[t]}, recorded {len(recorded[t])}")
+            every = 1 if t != "/sim/status" else max(1, int(args.rate / 10))
+            missing = sorted(set(range(0, info["ticks"], every)) -
+                             {ns // 1_000_000 for ns in recorded[t]})
+            print(f"  {t}: published {published[t]}, recorded {len(recorded[t])}; missing "
+                  f"ticks {missing[0]}..{missing[-1]}" if missing else "")
     print(f"throughput: {total_rec / elapsed:.0f} messages/s recorded"
           + (" without loss" if total_rec == total_pub else " (with loss)"))
     return 0

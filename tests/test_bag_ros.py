@@ -56,19 +56,25 @@ def test_recorder_round_trips_every_project_type(ros_context: Any, tmp_path: Pat
     typed = [(t, ty) for t, ty, _ in msgs if t != "/sim/end_effector"]
     rec = Recorder(bag, "mcap", typed, wanted=["/sim/end_effector", "/extra/point"],
                    context=ros_context)
-    ex = make_executor(ros_context, [pub_node, rec])
+    # The default of `hdforce record`: every topic discovery shows.
+    everything = Recorder(tmp_path / "all", "sqlite3", discover_all=True, context=ros_context,
+                          node_name="hdforce_recorder_all")
+    ex = make_executor(ros_context, [pub_node, rec, everything])
     try:
         assert spin_until(ex, lambda: not rec.missing and all(
-            p.get_subscription_count() >= 1 for p in pubs.values()), 10.0)
+            p.get_subscription_count() >= 2 for p in pubs.values()), 10.0)
         for t, _, m in msgs:
             pubs[t].publish(m)
         extra = msgs[7][2]
         pubs["/extra/point"].publish(extra)
-        assert spin_until(ex, lambda: rec.messages >= len(msgs) + 1, 10.0)
+        assert spin_until(ex, lambda: rec.messages >= len(msgs) + 1 and
+                          everything.messages >= len(msgs) + 1, 10.0)
     finally:
         rec.close()
+        everything.close()
         ex.shutdown()
         rec.destroy_node()
+        everything.destroy_node()
         pub_node.destroy_node()
     store = typestore()
     with BagReader(bag) as r:
@@ -79,6 +85,11 @@ def test_recorder_round_trips_every_project_type(ros_context: Any, tmp_path: Pat
         assert be[0].durability.name == "VOLATILE"
         assert r.topics["/clock"].qos[0].reliability.name == "RELIABLE"
         got = {t: d for t, _, d in r.messages()}
+    with BagReader(tmp_path / "all") as r:
+        assert r.storage == "sqlite3"
+        assert {t: i.msgtype for t, i in r.topics.items()} == {
+            **{t: ty for t, ty, _ in msgs}, "/extra/point": "geometry_msgs/msg/PointStamped"}
+        assert {t: d for t, _, d in r.messages()} == got
     for topic, msgtype, msg in [*msgs, ("/extra/point", "geometry_msgs/msg/PointStamped",
                                         extra)]:
         data = got[topic]
@@ -178,6 +189,7 @@ def test_replay_publishes_at_the_recorded_pace_with_clock(tmp_path: Path) -> Non
     import rclpy
     from rclpy.context import Context
     from rclpy.node import Node
+    from rclpy.qos import QoSProfile
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -201,10 +213,11 @@ def test_replay_publishes_at_the_recorded_pace_with_clock(tmp_path: Path) -> Non
     clocks: list[int] = []
     stop = threading.Event()
     sub_node = Node("replay_test_sub", context=sub_ctx)
-    sub_node.create_subscription(JointState, "/joint1/link_encoder", got.append, CONTROL_QOS,
+    deep = QoSProfile(depth=1000, reliability=CONTROL_QOS.reliability)
+    sub_node.create_subscription(JointState, "/joint1/link_encoder", got.append, deep,
                                  raw=True)
     sub_node.create_subscription(Clock, "/clock", lambda m: clocks.append(time_to_ns(m.clock)),
-                                 10)
+                                 deep)
     ex = make_executor(sub_ctx, [sub_node])
 
     def spin() -> None:

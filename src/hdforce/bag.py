@@ -160,6 +160,7 @@ class BagWriter:
         self._last_flush = time.monotonic()
         self._dirty = False
         self._closed = False
+        self._pending: list[tuple[int, int, bytes]] = []
         self._write_provisional()
 
     # -- topics
@@ -192,7 +193,17 @@ class BagWriter:
         t = self.topics.get(topic)
         if t is None:
             raise BagError(f"{self.path}: topic {topic} was not added to the bag")
-        self._writer.write(t.connection, timestamp_ns, data)
+        if self.storage == "sqlite3":
+            # Batched: one executemany per flush instead of one INSERT per message (what
+            # rosbags' Writer.write does, with its counters and time range kept the same).
+            w = self._writer
+            cid = t.connection.id
+            self._pending.append((cid, timestamp_ns, bytes(data)))
+            w.counts[cid] += 1
+            w.min_timestamp = min(timestamp_ns, w.min_timestamp)
+            w.max_timestamp = max(timestamp_ns, w.max_timestamp)
+        else:
+            self._writer.write(t.connection, timestamp_ns, data)
         t.count += 1
         self.count += 1
         if self.first_ns is None:
@@ -224,6 +235,11 @@ class BagWriter:
                 storage.chunk.bio.truncate()
             storage.bio.flush()
         else:
+            if self._pending:
+                storage.cursor.executemany(
+                    "INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
+                    self._pending)
+                self._pending = []
             storage.conn.commit()
         self._dirty = False
 
@@ -279,6 +295,9 @@ class BagWriter:
         """Finish the bag: index, summary, footer and the final ``metadata.yaml``."""
         if self._closed:
             return
+        if self._pending:
+            self._dirty = True
+            self.flush()
         self._closed = True
         for k, v in self._custom.items():
             self._writer.set_custom_data(k, v)

@@ -130,6 +130,15 @@ class _RecordCommand:
                     print(f"  ... {rec.messages} messages on {len(rec.topics)} topics",
                           flush=True)
                     last_print = now
+            # Take what is still queued in the middleware (until 0.2 s pass without news).
+            quiet_until = time.monotonic() + 0.2
+            drain_end = time.monotonic() + 2.0
+            seen = rec.messages
+            while time.monotonic() < min(quiet_until, drain_end):
+                executor.spin_once(timeout_sec=0.02)
+                if rec.messages != seen:
+                    seen = rec.messages
+                    quiet_until = time.monotonic() + 0.2
             missing = rec.missing
             rec.close()
             print(f"recorded {rec.messages} messages on {len(rec.topics)} topics to {out}")

@@ -119,6 +119,27 @@ def compute_metrics(config: Config, record: RunRecord, window: tuple[float, floa
     return metrics
 
 
+def _per_joint_figure(plt: Any, record: RunRecord, title: str, ylabel: str,
+                      curves: list[tuple[FloatArray, str, str]], path: Path) -> Path:
+    """One subplot per joint; ``curves`` are (values (k, n), matplotlib style, label)."""
+    n = len(record.names)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.5 * n), sharex=True, squeeze=False)
+    for i, j in enumerate(record.names):
+        ax = axes[i, 0]
+        for values, style, label in curves:
+            ax.plot(record.time, values[:, i], style, lw=0.9, label=label or None)
+        ax.set_ylabel(f"{j} {ylabel}")
+        if any(label for _, _, label in curves):
+            ax.legend(loc="upper right", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_run(config: Config, record: RunRecord, out_dir: Path, prefix: str = "") -> list[Path]:
     """Figures like the paper's: position tracking, position error, force tracking and error,
     torque estimate. Returns the PNG paths written."""
@@ -130,39 +151,14 @@ def plot_run(config: Config, record: RunRecord, out_dir: Path, prefix: str = "")
     out_dir.mkdir(parents=True, exist_ok=True)
     t = record.time
     qd, fd = reference_series(config, t)
-    paths: list[Path] = []
-    n = len(record.names)
-
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True, squeeze=False)
-    for i, j in enumerate(record.names):
-        ax = axes[i, 0]
-        ax.plot(t, qd[:, i], "r--", label=f"{j} desired")
-        ax.plot(t, record.link_angle[:, i], "b-", lw=0.9, label=f"{j} actual")
-        ax.set_ylabel("angle (rad)")
-        ax.legend(loc="upper right", fontsize=8)
-        ax.grid(True, alpha=0.3)
-    axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle(f"{config.name}: position tracking")
-    fig.tight_layout()
-    p = out_dir / f"{prefix}position_tracking.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.4 * n), sharex=True, squeeze=False)
-    for i, j in enumerate(record.names):
-        ax = axes[i, 0]
-        ax.plot(t, 1e3 * (record.link_angle[:, i] - qd[:, i]), "b-", lw=0.9)
-        ax.set_ylabel(f"{j} error (mrad)")
-        ax.grid(True, alpha=0.3)
-    axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle(f"{config.name}: position tracking error")
-    fig.tight_layout()
-    p = out_dir / f"{prefix}position_error.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-
+    paths = [
+        _per_joint_figure(plt, record, f"{config.name}: position tracking", "angle (rad)",
+                          [(qd, "r--", "desired"), (record.link_angle, "b-", "actual")],
+                          out_dir / f"{prefix}position_tracking.png"),
+        _per_joint_figure(plt, record, f"{config.name}: position tracking error",
+                          "error (mrad)", [(1e3 * (record.link_angle - qd), "b-", "")],
+                          out_dir / f"{prefix}position_error.png"),
+    ]
     if config.constraint.active:
         fig, axes = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
         axes[0].plot(t, fd, "r--", label="desired f_d")
@@ -186,20 +182,8 @@ def plot_run(config: Config, record: RunRecord, out_dir: Path, prefix: str = "")
         fig.savefig(p, dpi=110)
         plt.close(fig)
         paths.append(p)
-
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.4 * n), sharex=True, squeeze=False)
-    for i, j in enumerate(record.names):
-        ax = axes[i, 0]
-        ax.plot(t, record.joint_torque[:, i], "r--", label="true")
-        ax.plot(t, record.tau_hat[:, i], "b-", lw=0.8, label="estimated (eq. 14)")
-        ax.set_ylabel(f"{j} torque (N·m)")
-        ax.legend(loc="upper right", fontsize=8)
-        ax.grid(True, alpha=0.3)
-    axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle(f"{config.name}: joint torque estimate")
-    fig.tight_layout()
-    p = out_dir / f"{prefix}torque_estimate.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_per_joint_figure(
+        plt, record, f"{config.name}: joint torque estimate", "torque (N·m)",
+        [(record.joint_torque, "r--", "true"), (record.tau_hat, "b-", "estimated (eq. 14)")],
+        out_dir / f"{prefix}torque_estimate.png"))
     return paths

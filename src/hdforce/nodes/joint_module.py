@@ -241,27 +241,26 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         return stamp_ns(msg), float(pos), float(vel)
 
     def _on_motor(self, msg: JointState) -> None:
-        if not self._active:
-            return
-        half = self._read(msg)
-        if half is None:
-            return
-        if self._motor is not None and self._link is not None and \
-                self._motor[0] != self._link[0] and half[0] > self._motor[0] > self._link[0]:
-            self._missing()
-        self._motor = half
-        self._try_pair()
+        self._on_half(msg, motor=True)
 
     def _on_link(self, msg: JointState) -> None:
+        self._on_half(msg, motor=False)
+
+    def _on_half(self, msg: JointState, motor: bool) -> None:
+        """Store one encoder half; a newer half while the other side still waits on an older
+        stamp means that older sample lost its partner."""
         if not self._active:
             return
         half = self._read(msg)
         if half is None:
             return
-        if self._motor is not None and self._link is not None and \
-                self._motor[0] != self._link[0] and half[0] > self._link[0] > self._motor[0]:
+        mine, other = (self._motor, self._link) if motor else (self._link, self._motor)
+        if mine is not None and other is not None and half[0] > mine[0] > other[0]:
             self._missing()
-        self._link = half
+        if motor:
+            self._motor = half
+        else:
+            self._link = half
         self._try_pair()
 
     def _missing(self) -> None:

@@ -134,17 +134,22 @@ def qos_to_rosbags(profile: QoSProfile) -> Any:
                bool(profile.avoid_ros_namespace_conventions))
 
 
-def rosbags_to_qos(profiles: Sequence[Any]) -> QoSProfile:
-    """A QoS profile to publish a recorded topic with (its first offered profile)."""
+def rosbags_to_qos(profiles: Sequence[Any], min_depth: int = 100) -> QoSProfile:
+    """A QoS profile to publish a recorded topic with.
+
+    The first offered profile's reliability and durability (they decide compatibility), and a
+    history of at least ``min_depth`` (a deeper writer history only means fewer samples
+    dropped before a slow reader acknowledged them).
+    """
     if not profiles:
-        return common.CONTROL_QOS
+        profiles = default_qos()
     q = profiles[0]
     history = HistoryPolicy.KEEP_ALL if q.history.name == "KEEP_ALL" else HistoryPolicy.KEEP_LAST
     reliability = (ReliabilityPolicy.BEST_EFFORT if q.reliability.name == "BEST_EFFORT"
                    else ReliabilityPolicy.RELIABLE)
     durability = (DurabilityPolicy.TRANSIENT_LOCAL if q.durability.name == "TRANSIENT_LOCAL"
                   else DurabilityPolicy.VOLATILE)
-    return QoSProfile(history=history, depth=max(1, int(q.depth) or 10),  # type: ignore[no-untyped-call]
+    return QoSProfile(history=history, depth=max(min_depth, int(q.depth)),  # type: ignore[no-untyped-call]
                       reliability=reliability, durability=durability)
 
 

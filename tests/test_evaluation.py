@@ -1,0 +1,50 @@
+"""Tier 1: the run metrics against hand-computed values on a synthetic record."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hdforce.config import load_config
+from hdforce.evaluation import RunRecord, compute_metrics, plot_run, reference_series
+
+
+def _record(cfg, t: np.ndarray) -> RunRecord:  # type: ignore[no-untyped-def]
+    qd, fd = reference_series(cfg, t)
+    k = t.size
+    q = qd.copy()
+    q[:, 0] += 1e-3 * np.sin(7.0 * t)          # joint1 off by 1 mrad amplitude
+    tau = np.column_stack([10.0 * np.cos(t), 4.0 * np.sin(t)])
+    tau_hat = tau.copy()
+    tau_hat[:, 1] += 0.02                       # joint2 estimate biased by 0.02 N m
+    f = fd + 0.01 * np.where(np.arange(k) % 2 == 0, 1.0, -1.0)
+    return RunRecord(names=cfg.joint_names, time=t, link_angle=q, joint_torque=tau,
+                     constraint_force=f, tau_hat=tau_hat, motor_torque=np.zeros((k, 2)))
+
+
+def test_metrics_of_a_synthetic_record(tmp_path: Path) -> None:
+    cfg = load_config("config/config_a.yaml")
+    t = np.arange(0, 20001) * 1e-3
+    rec = _record(cfg, t)
+    m = compute_metrics(cfg, rec, (5.0, 20.0), {"mode": "lockstep"})
+    assert m["window_s"] == [5.0, 20.0]
+    assert m["samples_in_window"] == 15001
+    assert m["force_error_n"]["max"] == pytest.approx(0.01, rel=1e-9)
+    assert m["force_error_n"]["rms"] == pytest.approx(0.01, rel=1e-9)
+    sel = (t >= 5.0) & (t <= 20.0)
+    e1 = 1e-3 * np.sin(7.0 * t[sel])
+    assert m["position_error_rad"]["joint1"]["rms"] == pytest.approx(
+        math.sqrt(np.mean(e1 * e1)), rel=1e-6)
+    assert m["position_error_rad"]["joint2"]["max"] < 1e-12
+    te = m["torque_estimate_error_nm"]["joint2"]
+    assert te["rms"] == pytest.approx(0.02, rel=1e-9)
+    assert te["peak_true_torque"] == pytest.approx(4.0, rel=1e-6)
+    assert te["rms_percent_of_peak"] == pytest.approx(0.5, rel=1e-6)
+    assert m["loop"] == {"mode": "lockstep"}
+    paths = plot_run(cfg, rec, tmp_path)
+    assert [p.name for p in paths] == ["position_tracking.png", "position_error.png",
+                                       "force_tracking.png", "torque_estimate.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)
