@@ -23,7 +23,10 @@ def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def _short(path: str, tmp_path: Path) -> Config:
-    cfg = load_config(path).with_overrides({"task": {"smooth_start": 0.5}})
+    # A loaded 2-core CI box can stall a process for a second: a command timeout of 10 s still
+    # catches a module that stops answering, without braking one that was merely descheduled.
+    cfg = load_config(path).with_overrides({"task": {"smooth_start": 0.5},
+                                            "simulation": {"command_timeout": 10.0}})
     return cfg.save(tmp_path / Path(path).name)
 
 

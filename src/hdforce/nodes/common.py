@@ -9,7 +9,9 @@ Discovery
 QoS
     :data:`CONTROL_QOS` (reliable, keep last 10, volatile) for the encoder and command topics: it
     lost 0 of 5,000 messages at 1 kHz across processes, where best effort depth 1 lost ~1.4 %
-    (DESIGN §4). :data:`TRUTH_QOS` is the same profile for the ``/sim/*`` ground truth.
+    (DESIGN §4). :data:`TRUTH_QOS` (reliable, keep last 100) is for what only recorders read
+    (``/sim/*`` ground truth, telemetry): a reliable keep-last writer drops samples that a
+    CPU-starved reader has not acknowledged when its history is full, so these keep more.
 Stamps
     Simulation time is handled as integer nanoseconds (``int``) so that a sample's stamp and the
     stamp of the command answering it compare exactly (no float round trip): sample ``k`` of a
@@ -45,7 +47,7 @@ CONTROL_QOS = QoSProfile(  # type: ignore[no-untyped-call]
 TRUTH_QOS = QoSProfile(  # type: ignore[no-untyped-call]
     reliability=ReliabilityPolicy.RELIABLE,
     history=HistoryPolicy.KEEP_LAST,
-    depth=10,
+    depth=100,
     durability=DurabilityPolicy.VOLATILE,
 )
 

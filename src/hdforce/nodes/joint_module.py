@@ -47,6 +47,7 @@ from hdforce.nodes.common import (
     NS_PER_S,
     QUIET_PUBLISHER,
     QUIET_SUBSCRIPTION,
+    TRUTH_QOS,
     effort_command_topic,
     effort_message,
     link_encoder_topic,
@@ -181,7 +182,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             JointState, effort_command_topic(joint), CONTROL_QOS,
             event_callbacks=QUIET_PUBLISHER)
         self._tele_pub = self.create_lifecycle_publisher(
-            JointState, telemetry_topic(joint), CONTROL_QOS, event_callbacks=QUIET_PUBLISHER)
+            JointState, telemetry_topic(joint), TRUTH_QOS, event_callbacks=QUIET_PUBLISHER)
         tele = JointState()
         tele.name = list(ModuleTelemetry.field_names())
         self._tele_msg = tele
