@@ -4,7 +4,8 @@
 reliability and durability, history depth at least 100) at the recorded pace, i.e. message
 ``i`` at ``(t_i - t_0) / rate`` wall seconds after the start, where ``t_i`` is its receive
 time in the bag. ``/clock`` is published only with ``clock=True``: the recorded ``/clock``
-stream (the simulation time) when the bag has one, otherwise a ``rosgraph_msgs/Clock`` carrying each message's bag time before that message.
+stream (the simulation time) when the bag has one, otherwise a ``rosgraph_msgs/Clock``
+carrying each message's bag time before that message.
 
 :func:`redrive` feeds the recorded encoder stream of one module to a fresh
 :class:`~hdforce.nodes.joint_module.JointModuleNode` in this process, in lockstep (publish the
