@@ -43,6 +43,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--startup-timeout", type=float,
                    help="wall seconds to wait for the first commands")
     p.add_argument("--no-ground-truth", action="store_true", help="do not publish /sim/*")
+    p.add_argument("--truth-decimation", type=int,
+                   help="publish /sim/* ground truth every N samples")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start only when a recorder subscribes to every topic")
     p.add_argument("--free-space", action="store_true",
@@ -84,6 +86,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             params["command_timeout"] = args.command_timeout
         if args.startup_timeout is not None:
             params["startup_timeout"] = args.startup_timeout
+        if args.truth_decimation is not None:
+            params["truth_decimation"] = args.truth_decimation
         if args.wait_for_recorder:
             params["wait_for_recorder"] = True
         if args.no_ground_truth:

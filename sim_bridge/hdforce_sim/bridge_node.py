@@ -96,7 +96,7 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -236,6 +236,15 @@ class SimBridgeNode(Node):
             "wall seconds to wait for the first command of every module", D, 1e-6)
         self.publish_ground_truth: bool = self._declare(
             "publish_ground_truth", True, "publish /sim/* ground truth", B)
+        decimation = self.declare_parameter(
+            "truth_decimation", 1, ParameterDescriptor(
+                name="truth_decimation", type=ParameterType.PARAMETER_INTEGER,
+                description="publish /sim/* ground truth every N samples (real-time runs on a "
+                            "small machine: less load on the recorder)",
+                integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])).value
+        if isinstance(decimation, bool) or not isinstance(decimation, int) or decimation < 1:
+            raise _param_error("truth_decimation", f"must be an integer >= 1, got {decimation!r}")
+        self.truth_decimation: int = decimation
         self.wait_for_recorder: bool = self._declare(
             "wait_for_recorder", False, "before the first sample, wait (up to startup_timeout) "
             "until a recorder subscribes to every published topic", B)
@@ -351,7 +360,7 @@ class SimBridgeNode(Node):
             self.pub_motor[i].publish(self._msg_motor[i])
             self.pub_link[i].publish(self._msg_link[i])
         self.pub_clock.publish(self._clock_msg)
-        if self.publish_ground_truth and not republish:
+        if self.publish_ground_truth and not republish and self.k % self.truth_decimation == 0:
             self._publish_truth(self.stamp_ns)
         now = time.monotonic()
         self.last_publish = now

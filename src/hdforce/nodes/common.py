@@ -56,6 +56,17 @@ TRUTH_QOS = QoSProfile(  # type: ignore[no-untyped-call]
 #: subscription to every executor wait set, which is rebuilt on each ``spin_once``; without
 #: them the lockstep loop runs markedly faster (``scripts/bench_bridge.py``). The price: a
 #: peer with incompatible QoS is not warned about.
+#: A controller's encoder subscriptions: reliable, keep last 1. A controller must act on the
+#: freshest sample: in lockstep only one sample is ever outstanding, and in real time a module
+#: that fell behind must skip to the newest sample rather than work through a backlog of stale
+#: ones (with depth 10 a late module answered samples up to 10 ms old).
+SENSOR_QOS = QoSProfile(  # type: ignore[no-untyped-call]
+    reliability=ReliabilityPolicy.RELIABLE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
 #: Recorders and monitors: reliable with a deep reader history, so that a subscriber that falls
 #: behind for a moment (one Python executor receiving every topic of a run) loses nothing; with
 #: depth 10 a monitor across processes kept only 980 of 1,501 samples of a 2-module run.

@@ -65,6 +65,9 @@ class RunOptions:
         Where the child processes' output goes (``<node>.log``); None discards it.
     probe : callable or None
         Called with the monitor node at every spin of the run (tests inspect the ROS graph).
+    decimation : int or None
+        Publish ground truth and telemetry every N samples (default 1 in lockstep, 10 in real
+        time: on 2 cores the recorder's load otherwise starves the 1 kHz loop).
     """
 
     config: Config
@@ -80,6 +83,14 @@ class RunOptions:
     startup_timeout: float = 60.0
     log_dir: Path | None = None
     probe: Callable[[Any], None] | None = None
+    decimation: int | None = None
+
+    @property
+    def recording_decimation(self) -> int:
+        """Ground truth and telemetry every N samples: 1 in lockstep, 10 in real time."""
+        if self.decimation is not None:
+            return self.decimation
+        return 10 if self.mode == "realtime" else 1
 
 
 @dataclass
@@ -141,13 +152,14 @@ def _module_args(opts: RunOptions, joint: str) -> list[str]:
         args += ["--baseline", str(opts.baseline_file)]
     if opts.free_space:
         args.append("--free-space")
+    args += ["--ros-args", "-p", f"telemetry_decimation:={opts.recording_decimation}"]
     return args
 
 
 def _bridge_args(opts: RunOptions) -> list[str]:
     args = ["--config", opts.config.path, "--mode", opts.mode, "--duration",
             repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout)),
-            "--wait-for-recorder"]
+            "--wait-for-recorder", "--truth-decimation", str(opts.recording_decimation)]
     if opts.free_space:
         args.append("--free-space")
     return args
@@ -193,6 +205,7 @@ def run_graph(opts: RunOptions) -> RunResult:
         if opts.in_process:
             from hdforce_sim.bridge_node import SimBridgeNode
             from rclpy.lifecycle import TransitionCallbackReturn
+            from rclpy.parameter import Parameter
 
             from hdforce.nodes.joint_module import JointModuleNode
 
@@ -200,7 +213,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                 node = JointModuleNode(
                     j, config.path, str(opts.gains_file or ""),
                     str(opts.baseline_file or "") if not opts.free_space else "",
-                    opts.free_space, context=ctx)
+                    opts.free_space, context=ctx, parameter_overrides=[
+                        Parameter("telemetry_decimation", value=opts.recording_decimation)])
                 if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                     raise RunError(f"joint module {j} failed to configure: {node.last_error}")
                 node.trigger_activate()
@@ -209,7 +223,8 @@ def run_graph(opts: RunOptions) -> RunResult:
             bridge = SimBridgeNode(config, mode=opts.mode, context=ctx,
                                    constrained=not opts.free_space, duration=opts.duration,
                                    startup_timeout=opts.startup_timeout,
-                                   wait_for_recorder=True)
+                                   wait_for_recorder=True,
+                                   truth_decimation=opts.recording_decimation)
             executor.add_node(bridge)
             finished: Callable[[], bool] = lambda: bool(bridge.finished)  # noqa: E731
             processes = 1
@@ -291,7 +306,7 @@ def run_graph(opts: RunOptions) -> RunResult:
         loop = {
             "mode": opts.mode,
             "processes": processes,
-            "cycles": int(record.time.size),
+            "cycles": _int(status.get("samples_published")) or int(record.time.size),
             "real_time_factor": sim_span / span if span and span > 0 else math.nan,
             "missed_commands": missed,
             "wall_time_s": time.monotonic() - wall0,

@@ -47,6 +47,7 @@ from hdforce.nodes.common import (
     NS_PER_S,
     QUIET_PUBLISHER,
     QUIET_SUBSCRIPTION,
+    SENSOR_QOS,
     TRUTH_QOS,
     effort_command_topic,
     effort_message,
@@ -111,7 +112,8 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self.declare_parameter("free_space", free_space, ParameterDescriptor(
             description="No force control (the free-space run that records the baseline)"))
         self.declare_parameter("telemetry_decimation", 1, ParameterDescriptor(
-            description="Publish telemetry every N samples (0: never)",
+            description="Publish telemetry for the samples whose index is a multiple of N "
+                        "(0: never)",
             integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
         self.config: Config | None = None
         self.law: JointModuleLaw | None = None
@@ -119,6 +121,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self.counters = RejectCounters()
         self.answered = 0
         self._period = 0.001
+        self._period_ns = 1_000_000
         self._motor: tuple[int, float, float] | None = None
         self._link: tuple[int, float, float] | None = None
         self._last_ns = -1
@@ -169,12 +172,13 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self.joint = joint
         self.law = JointModuleLaw(config, joint, gains, baseline)
         self._period = config.simulation.control_period
+        self._period_ns = max(1, round(self._period * NS_PER_S))
         self._tele_every = int(self.get_parameter("telemetry_decimation").value)
         self._subs = [
             self.create_subscription(JointState, motor_encoder_topic(joint), self._on_motor,
-                                     CONTROL_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+                                     SENSOR_QOS, event_callbacks=QUIET_SUBSCRIPTION),
             self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
-                                     CONTROL_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+                                     SENSOR_QOS, event_callbacks=QUIET_SUBSCRIPTION),
         ]
         # No default QoS event handlers: they sit in every wait set and cost a third of the
         # executor's time at 1 kHz (measured by the bridge's author).
@@ -301,7 +305,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._publish_command(ns, cmd.motor_torque)
         self._last_torque = cmd.motor_torque
         self.answered += 1
-        if self._tele_every and self.answered % self._tele_every == 0:
+        if self._tele_every and (ns // self._period_ns) % self._tele_every == 0:
             self._publish_telemetry(ns, cmd)
 
     def _publish_command(self, ns: int, torque: float) -> None:
