@@ -9,6 +9,8 @@ per node) for:
 ``params +20 %``    controllers told every nominal parameter 20 % high (link masses and
                     inertias, rotor inertias, harmonic-drive stiffnesses K_fo and K_go,
                     friction)
+``dynamics +20 %``  the same without the harmonic drive (its compliance model exact): what
+                    the control law itself tolerates, apart from the torque estimator
 ``realtime``        the bridge steps on the wall clock and applies the latest command held
 ``paper_literal``   eq. 45 as printed (with the project's gains)
 
@@ -32,12 +34,15 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
-CASES = ("nominal", "quantized", "params +20 %", "realtime", "paper_literal")
+CASES = ("nominal", "quantized", "params +20 %", "dynamics +20 %", "realtime",
+         "paper_literal")
 SLUG = {"nominal": "nominal", "quantized": "quantized", "params +20 %": "params_plus20",
-        "realtime": "realtime", "paper_literal": "paper_literal"}
+        "dynamics +20 %": "dynamics_plus20", "realtime": "realtime",
+        "paper_literal": "paper_literal"}
 
 
-def _scaled_nominal(raw: dict[str, Any], factor: float) -> dict[str, Any]:
+def _scaled_nominal(raw: dict[str, Any], factor: float, drive: bool = True
+                    ) -> dict[str, Any]:
     over: dict[str, Any] = {}
     for m in raw["plant"]["modules"]:
         link = m["link"]
@@ -46,10 +51,12 @@ def _scaled_nominal(raw: dict[str, Any], factor: float) -> dict[str, Any]:
         over[m["name"]] = {
             "link": {"mass": link["mass"] * factor, "inertia": link["inertia"] * factor},
             "rotor_inertia": m["rotor_inertia"] * factor,
-            "harmonic_drive": {"K_fo": hd["K_fo"] * factor, "K_go": hd["K_go"] * factor},
             "friction": {k: v * factor for k, v in fr.items()
                          if k != "coulomb_velocity_scale"},
         }
+        if drive:
+            over[m["name"]]["harmonic_drive"] = {"K_fo": hd["K_fo"] * factor,
+                                                 "K_go": hd["K_go"] * factor}
     return over
 
 
@@ -65,6 +72,8 @@ def case_config(path: Path, case: str, out: Path) -> tuple[Any, str]:
             for m in cfg.raw["plant"]["modules"]]}})
     elif case == "params +20 %":
         cfg = cfg.with_overrides({"nominal": _scaled_nominal(cfg.raw, 1.2)})
+    elif case == "dynamics +20 %":
+        cfg = cfg.with_overrides({"nominal": _scaled_nominal(cfg.raw, 1.2, drive=False)})
     elif case == "realtime":
         mode = "realtime"
     elif case == "paper_literal":
