@@ -69,17 +69,17 @@ def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
 def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> None:
     cfg = _short("config/config_a.yaml", tmp_path)
     seen: dict[str, set[str]] = {}
-    errors: list[str] = []
+    nodes: set[str] = set()
+    modules = {f"{j}_module": j for j in cfg.joint_names}
 
     def probe(node: Any) -> None:
-        for j in cfg.joint_names:
-            try:
-                subs = node.get_subscriber_names_and_types_by_node(f"{j}_module", "/")
-            except Exception as exc:  # the node may not be discovered yet
-                errors.append(f"{j}: {type(exc).__name__}: {exc}")
-                continue
-            if subs:
-                seen.setdefault(j, set()).update(name for name, _ in subs)
+        # From the topics' side: every subscription of every topic, with its node's name.
+        nodes.update(n for n, _ in node.get_node_names_and_namespaces())
+        for topic, _ in node.get_topic_names_and_types():
+            for info in node.get_subscriptions_info_by_topic(topic):
+                joint = modules.get(info.node_name)
+                if joint is not None:
+                    seen.setdefault(joint, set()).add(topic)
 
     m = _run(cfg, 1.5, False, tmp_path, probe)
     assert m["loop"]["processes"] == 1 + len(cfg.joint_names)
@@ -87,7 +87,7 @@ def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> N
     allowed_extra = {"/parameter_events", "/clock"}
     for j in cfg.joint_names:
         own = {f"/{j}/motor_encoder", f"/{j}/link_encoder"}
-        assert own <= seen.get(j, set()), (j, seen.get(j), errors[-3:])
+        assert own <= seen.get(j, set()), (j, seen.get(j), sorted(nodes))
         assert seen[j] - own <= allowed_extra, (j, seen[j])
     assert np.isfinite(m["loop"]["real_time_factor"])
 

@@ -67,7 +67,9 @@ class RunOptions:
         Called with the monitor node at every spin of the run (tests inspect the ROS graph).
     decimation : int or None
         Publish ground truth and telemetry every N samples (default 1 in lockstep, 10 in real
-        time: on 2 cores the recorder's load otherwise starves the 1 kHz loop).
+        time: on 2 cores the recorder's load otherwise starves the 1 kHz loop). In real time
+        the monitor also records only the evaluation streams (``/clock``, ``/sim/*``,
+        telemetry), not the encoders and commands.
     """
 
     config: Config
@@ -200,7 +202,8 @@ def run_graph(opts: RunOptions) -> RunResult:
     wall0 = time.monotonic()
     try:
         monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx,
-                             custom_data=run_custom_data(opts) if opts.bag_path else None)
+                             custom_data=run_custom_data(opts) if opts.bag_path else None,
+                             evaluation_only=opts.mode == "realtime")
         executor.add_node(monitor)
         if opts.in_process:
             from hdforce_sim.bridge_node import SimBridgeNode

@@ -181,15 +181,24 @@ class RunMonitor(Recorder):
     context : rclpy Context, optional
     custom_data : mapping, optional
         The bag's ``custom_data`` (:func:`run_custom_data`).
+    evaluation_only : bool
+        Subscribe to (and record) only what the metrics need: ``/clock``, the ground truth and
+        the telemetry, not the encoder and command streams (real-time runs on a small machine,
+        where receiving every message of the 1 kHz loop starves the loop itself).
     """
 
     def __init__(self, names: Sequence[str], bag_path: Path | None = None,
                  storage: str = "mcap", *, context: Any = None,
                  node_name: str = "hdforce_run_monitor",
-                 custom_data: dict[str, str] | None = None) -> None:
+                 custom_data: dict[str, str] | None = None,
+                 evaluation_only: bool = False) -> None:
         self.streams = RunStreams(names)
         self.names = tuple(names)
-        super().__init__(bag_path, storage, run_topics(self.names), custom_data=custom_data,
+        topics = run_topics(self.names)
+        if evaluation_only:
+            topics = [(t, c) for t, c in topics if not t.endswith(
+                ("/motor_encoder", "/link_encoder", "/effort_command"))]
+        super().__init__(bag_path, storage, topics, custom_data=custom_data,
                          context=context, node_name=node_name)
 
     def on_message(self, topic: str, data: bytes, timestamp_ns: int) -> None:
