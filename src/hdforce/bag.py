@@ -29,6 +29,7 @@ Errors
 from __future__ import annotations
 
 import base64
+import contextlib
 import os
 import shutil
 import sqlite3
@@ -161,6 +162,7 @@ class BagWriter:
         self._dirty = False
         self._closed = False
         self._pending: list[tuple[int, int, bytes]] = []
+        self._defer_metadata = False
         self._write_provisional()
 
     # -- topics
@@ -176,9 +178,26 @@ class BagWriter:
         conn = self._writer.add_connection(topic, msgtype, typestore=typestore(),
                                            offered_qos_profiles=profiles)
         self.topics[topic] = _Topic(topic, msgtype, profiles, conn)
-        self._write_provisional()
+        if not self._defer_metadata:
+            self._write_provisional()
         self._dirty = True
         self.flush()
+
+    @contextlib.contextmanager
+    def deferred_metadata(self) -> Iterator[None]:
+        """Within the block, topics added do not rewrite the provisional ``metadata.yaml``;
+        it is rewritten once at the end.
+
+        (Each rewrite dumps the whole custom_data, which for a run holds the configuration,
+        the gains and the baseline: rewriting it per topic cost ~3 s at the start of a run.)
+        """
+        self._defer_metadata = True
+        try:
+            yield
+        finally:
+            self._defer_metadata = False
+            if not self._closed:
+                self._write_provisional()
 
     def _add_raw(self, topic: str, msgtype: str, qos: Sequence[Any], msgdef: str,
                  rihs01: str) -> None:

@@ -211,8 +211,13 @@ class Recorder(Node):  # type: ignore[misc]
         self.wanted = [t for t in wanted if t not in dict(topics)]
         self.discover_all = bool(discover_all)
         try:
-            for topic, msgtype in topics:
-                self.add_topic(topic, msgtype)
+            if self.writer is not None:
+                with self.writer.deferred_metadata():
+                    for topic, msgtype in topics:
+                        self.add_topic(topic, msgtype)
+            else:
+                for topic, msgtype in topics:
+                    self.add_topic(topic, msgtype)
         except BaseException:
             self.close()
             raise
