@@ -48,11 +48,13 @@ def pong() -> int:
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     deadline = time.monotonic() + 120.0
+    from rclpy.executors import ExternalShutdownException
+
     try:
         while time.monotonic() < deadline and rclpy.ok():  # type: ignore[attr-defined]
             ex.spin_once(timeout_sec=0.1)
-    except KeyboardInterrupt:
-        pass
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # SIGTERM from the benchmark: rclpy's handler shut the context down
     return 0
 
 
