@@ -35,48 +35,36 @@ from sensor_msgs.msg import JointState
 #: Environment variable that limits DDS discovery (DESIGN §4).
 DISCOVERY_RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
-#: Reliable, keep last 10, volatile: the encoder and command topics (DESIGN §4).
-CONTROL_QOS = QoSProfile(  # type: ignore[no-untyped-call]
-    reliability=ReliabilityPolicy.RELIABLE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    durability=DurabilityPolicy.VOLATILE,
-)
+def reliable_qos(depth: int) -> QoSProfile:
+    """Reliable, keep last ``depth``, volatile: every profile of the project."""
+    return QoSProfile(  # type: ignore[no-untyped-call]
+        reliability=ReliabilityPolicy.RELIABLE,
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
-#: Ground truth and status topics: same profile as the control topics.
-TRUTH_QOS = QoSProfile(  # type: ignore[no-untyped-call]
-    reliability=ReliabilityPolicy.RELIABLE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=100,
-    durability=DurabilityPolicy.VOLATILE,
-)
+
+#: The encoder and command topics: reliable, keep last 10 (lost 0 of 5,000 at 1 kHz across
+#: processes, where best effort depth 1 lost ~1.4 %, DESIGN §4).
+CONTROL_QOS = reliable_qos(10)
+
+#: What only recorders read (``/sim/*`` ground truth, telemetry, ``/clock``): keep last 100, as
+#: a reliable keep-last writer drops the samples a CPU-starved reader has not acknowledged when
+#: its history is full.
+TRUTH_QOS = reliable_qos(100)
+
+#: A controller's encoder subscriptions: keep last 1. A controller must act on the freshest
+#: sample: in lockstep only one sample is ever outstanding, and in real time a module that fell
+#: behind must skip to the newest sample rather than work through a backlog of stale ones (with
+#: depth 10 a late module answered samples up to 10 ms old).
+SENSOR_QOS = reliable_qos(1)
 
 #: ``event_callbacks=`` of publishers / subscriptions on the 1 kHz path: no QoS event handlers.
 #: rclpy's default handlers (incompatible QoS / type warnings) add two entities per publisher or
 #: subscription to every executor wait set, which is rebuilt on each ``spin_once``; without
 #: them the lockstep loop runs markedly faster (``scripts/bench_bridge.py``). The price: a
 #: peer with incompatible QoS is not warned about.
-#: A controller's encoder subscriptions: reliable, keep last 1. A controller must act on the
-#: freshest sample: in lockstep only one sample is ever outstanding, and in real time a module
-#: that fell behind must skip to the newest sample rather than work through a backlog of stale
-#: ones (with depth 10 a late module answered samples up to 10 ms old).
-SENSOR_QOS = QoSProfile(  # type: ignore[no-untyped-call]
-    reliability=ReliabilityPolicy.RELIABLE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    durability=DurabilityPolicy.VOLATILE,
-)
-
-#: Recorders and monitors: reliable with a deep reader history, so that a subscriber that falls
-#: behind for a moment (one Python executor receiving every topic of a run) loses nothing; with
-#: depth 10 a monitor across processes kept only 980 of 1,501 samples of a 2-module run.
-RECORD_QOS = QoSProfile(  # type: ignore[no-untyped-call]
-    reliability=ReliabilityPolicy.RELIABLE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10000,
-    durability=DurabilityPolicy.VOLATILE,
-)
-
 QUIET_PUBLISHER = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUBSCRIPTION = SubscriptionEventCallbacks(use_default_callbacks=False)
 
