@@ -110,6 +110,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         text = str(exc).splitlines()[0] if str(exc) else ""
         print(f"hdforce-sim-bridge: parameter: {type(exc).__name__}: {text}", file=sys.stderr)
         status = 2
+    except Exception as exc:  # a runtime failure: one line, exit 1, never a traceback
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        print(f"hdforce-sim-bridge: runtime failure: {type(exc).__name__}: {text}",
+              file=sys.stderr)
+        status = 1
     finally:
         if node is not None:
             node.destroy_node()

@@ -185,7 +185,11 @@ def _check_number(value: Any, file: str, key: str, *, gt: float | None = None,
                   lt: float | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(file, key, f"must be a number, got {_kind(value)}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:
+        raise ConfigError(file, key, f"must be finite, got an integer of "
+                                     f"{len(str(value))} digits") from None
     if not math.isfinite(x):
         raise ConfigError(file, key, f"must be finite, got {x}")
     if gt is not None and not x > gt:
@@ -795,7 +799,7 @@ def _parse_robot(node: _Node, file: str) -> RobotParams:
 
 def _parse_module(n: _Node) -> ModuleParams:
     name = n.string("name")
-    if not name.replace("_", "").isalnum() or not name[0].isalpha():
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", name):
         raise n.error("name", f"must be letters, digits and _ starting with a letter "
                               f"(it names ROS topics), got {name!r}")
     mounting = n.string("mounting", "serial", choices=("serial", "base"))
@@ -845,10 +849,10 @@ def _parse_nominal(plant_node: _Node, nominal: Any, file: str) -> RobotParams:
     raw = copy.deepcopy(dict(plant_node.data))
     names = [m.get("name") if isinstance(m, Mapping) else None for m in raw["modules"]]
     for joint in top.data:
-        over = top.node(joint)
         if joint == "gravity":
             raw["gravity"] = top.raw("gravity")
             continue
+        over = top.node(joint)
         if joint not in names:
             raise top.error(joint, f"unknown joint; known: {', '.join(map(str, names))}")
         i = names.index(joint)
@@ -972,6 +976,8 @@ def _parse_simulation(n: _Node) -> SimulationParams:
 
 
 def _default_centers(dim: int, neurons: int, span: float) -> tuple[tuple[float, ...], ...]:
+    if neurons == 1:
+        return (tuple(0.0 for _ in range(dim)),)
     return tuple(
         tuple(-span + 2 * span * k / (neurons - 1) for _ in range(dim)) for k in range(neurons))
 

@@ -281,6 +281,7 @@ class JointModuleLaw:
         self.steps = 0
         self.rbf.reset()
         self.estimator.reset()
+        self.reference.reset()
 
     def _discretize(self, dt: float) -> None:
         """Zero-order-hold discretization of (A_c, B_c) for step ``dt`` (cached)."""

@@ -88,6 +88,11 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
     return metrics
 
 
+def _check_duration(duration: float) -> None:
+    if not (math.isfinite(duration) and duration > 0):
+        raise HdforceError(f"--duration must be a finite number of seconds > 0, got {duration}")
+
+
 class _RunCommand:
     def add_parser(self, subparsers: Any) -> None:
         p = subparsers.add_parser("run", help="run the task on the distributed node graph",
@@ -105,8 +110,12 @@ class _RunCommand:
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(self, args: argparse.Namespace) -> int:
-        if not args.duration > 0:
-            raise HdforceError(f"--duration must be > 0, got {args.duration}")
+        _check_duration(args.duration)
+        if args.window is not None and not (math.isfinite(args.window[0]) and
+                                            math.isfinite(args.window[1]) and
+                                            args.window[0] < args.window[1]):
+            raise HdforceError(f"--window must be two finite times T0 < T1, got "
+                               f"{args.window[0]} {args.window[1]}")
         config = load_config(args.config)
         out = Path(args.out)
         metrics = execute_run(config, args.duration, out, mode=args.mode,
@@ -138,6 +147,7 @@ class _CalibrateCommand:
         from hdforce.gains import gains_for, save_gains
         from hdforce.nodes.graph import cache_dir, ensure_baseline
 
+        _check_duration(args.duration)
         config = load_config(args.config)
         gains_path = cache_dir() / "gains" / f"{config.name}-{config.fingerprint()}.yaml"
         gains_path.parent.mkdir(parents=True, exist_ok=True)

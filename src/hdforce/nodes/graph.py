@@ -218,10 +218,11 @@ def run_graph(opts: RunOptions) -> RunResult:
                     str(opts.baseline_file or "") if not opts.free_space else "",
                     opts.free_space, context=ctx, parameter_overrides=[
                         Parameter("telemetry_decimation", value=opts.recording_decimation)])
+                modules.append(node)            # destroyed in the finally block either way
                 if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                     raise RunError(f"joint module {j} failed to configure: {node.last_error}")
-                node.trigger_activate()
-                modules.append(node)
+                if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                    raise RunError(f"joint module {j} failed to activate")
                 executor.add_node(node)
             bridge = SimBridgeNode(config, mode=opts.mode, context=ctx,
                                    constrained=not opts.free_space, duration=opts.duration,
@@ -291,6 +292,8 @@ def run_graph(opts: RunOptions) -> RunResult:
         while time.monotonic() < t_end:
             executor.spin_once(timeout_sec=0.02)
         progress.done()
+        if bridge is not None and bridge.failure:
+            raise RunError(f"sim_bridge: {bridge.failure}")
         if not opts.in_process:
             rc = children[-1][1].returncode
             if rc != 0:
@@ -353,6 +356,7 @@ def _int(value: str | None) -> int:
 # ---------------------------------------------------------------------------------------------
 # Free-space baseline (eq. 15)
 
+_SIM_SOURCES = ("model.py", "passive.c", "passive.py", "physics.py")
 _LAW_SOURCES = ("control_law.py", "estimator.py", "rbf.py", "reference.py", "lmi.py",
                 "dynamics.py", "harmonic_drive.py", "kinematics.py")
 
@@ -366,14 +370,24 @@ def cache_dir() -> Path:
 def baseline_key(config: Config, duration: float) -> str:
     """Key of the free-space baseline: everything that shapes the free-space motion."""
     h = hashlib.sha256()
-    h.update(config.fingerprint("plant", "nominal", "task", "initial_state", "simulation",
-                                "controller").encode())
+    # The constraint too: the free-space run follows the same reference, whose on-constraint
+    # module is solved from the constraint's geometry.
+    h.update(config.fingerprint("plant", "nominal", "constraint", "task", "initial_state",
+                                "simulation", "controller").encode())
     h.update(repr(float(duration)).encode())
     core = Path(__file__).resolve().parent.parent
-    for name in _LAW_SOURCES:
-        p = core / name
+    import hdforce_sim
+
+    sim = Path(hdforce_sim.__file__).resolve().parent
+    for p in [*(core / name for name in _LAW_SOURCES),
+              *(sim / name for name in _SIM_SOURCES)]:
         if p.exists():
             h.update(p.read_bytes())
+    gf = config.controller.gains_file
+    if gf is not None:
+        gp = Path(gf) if Path(gf).is_absolute() else Path(config.path).resolve().parent / gf
+        if gp.exists():
+            h.update(gp.read_bytes())
     return h.hexdigest()[:20]
 
 

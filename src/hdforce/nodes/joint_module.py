@@ -72,6 +72,7 @@ class RejectCounters:
     missing_partner: int = 0
     wrong_joint: int = 0
     repeated: int = 0
+    law_errors: int = 0
 
     def total(self) -> int:
         return self.non_finite + self.backwards + self.missing_partner + self.wrong_joint
@@ -142,6 +143,10 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             self._configure()
         except (HdforceError, KeyError, ValueError, OSError) as exc:
             self.last_error = str(exc).strip("'\"")
+            self.get_logger().error(f"configure failed: {self.last_error}")
+            return TransitionCallbackReturn.FAILURE
+        except Exception as exc:  # a bug or an unexpected input: still one line, still FAILURE
+            self.last_error = f"{type(exc).__name__}: {exc}"
             self.get_logger().error(f"configure failed: {self.last_error}")
             return TransitionCallbackReturn.FAILURE
         return TransitionCallbackReturn.SUCCESS
@@ -301,7 +306,16 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             self._publish_command(ns, self._last_torque)
             return
         assert self.law is not None
-        cmd = self.law.update(sample, self._period)
+        try:
+            cmd = self.law.update(sample, self._period)
+        except (ValueError, ArithmeticError) as exc:
+            # e.g. a reference that cannot reach the surface: hold the last safe torque
+            self.counters.law_errors += 1
+            self.get_logger().error(
+                f"{self.joint}: the law failed at {ns} ns ({exc}); holding the last motor "
+                f"torque {self._last_torque:.6g} N·m", throttle_duration_sec=1.0)
+            self._publish_command(ns, self._last_torque)
+            return
         self._publish_command(ns, cmd.motor_torque)
         self._last_torque = cmd.motor_torque
         self.answered += 1

@@ -12,6 +12,7 @@ config, gains_file, baseline_file, free_space, telemetry_decimation). Exits 0 on
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 from types import FrameType
@@ -43,6 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-autostart", action="store_true",
                         help="do not configure and activate")
     args = parser.parse_args(args_in)
+    if args.joint and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", args.joint):
+        print(f"hdforce-joint-module: --joint {args.joint!r}: a joint name is letters, digits "
+              f"and _ starting with a letter (it names ROS topics)", file=sys.stderr)
+        return 2
 
     ensure_local_discovery()
     rclpy.init(args=["hdforce-joint-module", *ros_args],
@@ -54,9 +59,16 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    node = JointModuleNode(args.joint, args.config, args.gains, args.baseline, args.free_space)
+    node = None
     code = 0
     try:
+        try:
+            node = JointModuleNode(args.joint, args.config, args.gains, args.baseline,
+                                   args.free_space)
+        except Exception as exc:  # e.g. an invalid node name from --joint, a mistyped -p
+            text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            print(f"hdforce-joint-module: {type(exc).__name__}: {text}", file=sys.stderr)
+            return 2
         if not args.no_autostart:
             # The failure is printed once, below, as the command's one line.
             node.get_logger().set_level(LoggingSeverity.FATAL)
@@ -71,8 +83,14 @@ def main(argv: list[str] | None = None) -> int:
         while not stop["flag"] and rclpy.ok():  # type: ignore[attr-defined]
             executor.spin_once(timeout_sec=0.1)
         node.get_logger().info(node.summary())
+    except Exception as exc:  # a runtime failure: one line, exit 1
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        print(f"hdforce-joint-module: runtime failure: {type(exc).__name__}: {text}",
+              file=sys.stderr)
+        code = 1
     finally:
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         if rclpy.ok():  # type: ignore[attr-defined]
             rclpy.shutdown()
     return code

@@ -1,0 +1,119 @@
+"""Tier 1: the configuration schema: both paper configurations load, and every kind of bad
+input fails with one line naming the file, the key and the problem."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from hdforce.cli import main as hdforce
+from hdforce.config import load_config, parse_config
+from hdforce.errors import ConfigError
+
+A = "config/config_a.yaml"
+
+
+def test_paper_configurations_load() -> None:
+    a = load_config(A)
+    b = load_config("config/config_b.yaml")
+    assert a.joint_names == b.joint_names == ("joint1", "joint2")
+    assert a.plant.module("joint2").mounting == "base"
+    assert b.plant.module("joint2").mounting == "serial"
+    assert a.constraint.type == "line" and b.constraint.type == "joint_cosine"
+    assert a.nominal == a.plant  # no overrides: controllers are told the truth
+    assert a.controller == b.controller  # one set of controller parameters for both
+
+
+def _raw() -> dict[str, Any]:
+    return copy.deepcopy(load_config(A).raw)
+
+
+def _set(raw: dict[str, Any], path: list[Any], value: Any) -> dict[str, Any]:
+    node = raw
+    for k in path[:-1]:
+        node = node.setdefault(k, {}) if isinstance(node, dict) else node[k]
+    node[path[-1]] = value
+    return raw
+
+
+@pytest.mark.parametrize(("path", "value", "key", "problem"), [
+    (["plant", "modules", 0, "gear_ratio"], -1, "plant.modules[0].gear_ratio", "must be > 1"),
+    (["plant", "modules", 1, "harmonic_drive", "K_fo"], "stiff",
+     "plant.modules[1].harmonic_drive.K_fo", "must be a number"),
+    (["plant", "modules", 0, "link", "mass"], float("nan"), "plant.modules[0].link.mass",
+     "must be finite"),
+    (["plant", "modules", 0, "name"], "jöint1", "plant.modules[0].name", "letters, digits"),
+    (["plant", "modules", 0, "mounting"], "wall", "plant.modules[0].mounting", "one of"),
+    (["plant", "modules", 0, "link", "colour"], "red", "plant.modules[0].link.colour",
+     "unknown key"),
+    (["nominal"], {"joint7": {"link": {"mass": 1.0}}}, "nominal.joint7", "unknown joint"),
+    (["constraint", "type"], "sphere", "constraint.type", "one of"),
+    (["task", "references", "joint2"], {"type": "spline"}, "task.references.joint2.type",
+     "one of"),
+    (["initial_state", "q"], {"joint1": 1.0}, "initial_state.q.joint2", "is required"),
+    (["simulation", "control_period"], 0.0007, "simulation.control_period",
+     "whole multiple"),
+    (["controller", "synthesis", "disc_radius"], 20.0, "controller.synthesis.disc_radius",
+     "must be < disc_center"),
+    (["controller", "law"], "pid", "controller.law", "one of"),
+    (["plant", "modules", 0, "gear_ratio"], 10**400, "plant.modules[0].gear_ratio",
+     "must be finite"),
+])
+def test_bad_values_name_the_file_and_key(path: list[Any], value: Any, key: str,
+                                          problem: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_set(_raw(), path, value), "cfg.yaml")
+    msg = str(info.value)
+    assert msg.startswith(f"cfg.yaml: {key}: "), msg
+    assert problem in msg
+    assert "\n" not in msg
+
+
+def test_nominal_overrides_are_one_edit_and_gravity_too() -> None:
+    raw = _raw()
+    raw["nominal"] = {"joint1": {"link": {"mass": 2.4}}, "gravity": [0.0, -9.0]}
+    cfg = parse_config(raw, "cfg.yaml")
+    assert cfg.nominal.module("joint1").link.mass == 2.4
+    assert cfg.plant.module("joint1").link.mass == 2.0
+    assert cfg.nominal.gravity == (0.0, -9.0) and cfg.plant.gravity == (0.0, -9.81)
+
+
+def test_single_neuron_networks_are_valid() -> None:
+    raw = _raw()
+    raw["controller"]["rbf"] = {"neurons": 1}
+    cfg = parse_config(raw, "cfg.yaml")
+    assert cfg.controller.rbf.f.centers == ((0.0, 0.0),)
+
+
+def test_yaml_floats_and_files(tmp_path: Path) -> None:
+    p = tmp_path / "c.yaml"
+    p.write_text(Path(A).read_text())
+    assert load_config(p).plant.modules[0].harmonic_drive.K_fo == 1.0e4  # "1.0e4" is a number
+    p.write_text("name: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"c.yaml: invalid YAML at line"):
+        load_config(p)
+    with pytest.raises(ConfigError, match=r"nosuch.yaml: no such file"):
+        load_config(tmp_path / "nosuch.yaml")
+
+
+def test_save_round_trip(tmp_path: Path) -> None:
+    cfg = load_config(A).with_overrides({"task": {"smooth_start": 0.5}})
+    back = cfg.save(tmp_path / "x.yaml")
+    assert back.task == cfg.task and back.plant == cfg.plant
+    assert yaml.safe_load((tmp_path / "x.yaml").read_text())["task"]["smooth_start"] == 0.5
+
+
+@pytest.mark.parametrize("argv", [
+    ["calibrate", "--config", A, "--duration", "0"],
+    ["run", "--config", A, "--duration", "inf", "--out", "/tmp/never"],
+    ["run", "--config", A, "--duration", "2", "--out", "/tmp/never", "--window", "3", "1"],
+])
+def test_bad_durations_and_windows_exit_2(argv: list[str],
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    assert hdforce(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hdforce: error: --")
