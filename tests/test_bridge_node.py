@@ -418,7 +418,8 @@ def test_realtime_mode_runs_and_counts_missing() -> None:
     cfg = load_config(CONFIG_A)
     res = run_bridge(cfg, lambda ctx: [HoldingController(cfg, "joint1", context=ctx),
                                        EvenController(cfg, "joint2", context=ctx)],
-                     mode="realtime", duration=0.2, publish_ground_truth=False)
+                     mode="realtime", duration=0.2, publish_ground_truth=False,
+                     max_command_age=0.0)     # counting only: no stale-command watchdog
     c = res.bridge_counters
     assert res.finished and c["steps"] == 200
     assert c["commands_accepted"] > 0
@@ -428,10 +429,30 @@ def test_realtime_mode_runs_and_counts_missing() -> None:
     assert res.safe_state == []
 
 
+class FirstFiveController(HoldingController):
+    """Answers the first five samples only, then falls silent (a module that hung)."""
+
+    def _answer(self, ns: int, motor: tuple[float, float], link: tuple[float, float]) -> None:
+        if ns // PERIOD_NS < 5:
+            super()._answer(ns, motor, link)
+
+
+def test_realtime_watchdog_brakes_a_module_whose_commands_go_stale() -> None:
+    cfg = load_config(CONFIG_A)
+    res = run_bridge(cfg, lambda ctx: [FirstFiveController(cfg, "joint1", context=ctx),
+                                       FirstFiveController(cfg, "joint2", context=ctx)],
+                     mode="realtime", duration=0.3, publish_ground_truth=False,
+                     max_command_age=0.02)
+    # well before the 1 s wall-clock command timeout: the held commands are > 20 ms stale
+    assert res.finished and res.bridge_counters["steps"] == 300
+    assert sorted(res.safe_state) == ["joint1", "joint2"]
+    assert res.brake_on == [1, 1]
+
+
 def test_realtime_missing_module_is_braked() -> None:
     cfg = load_config(CONFIG_A)
     res = run_bridge(cfg, holders(cfg, ["joint1"]), mode="realtime", duration=0.3,
-                     startup_timeout=0.1, publish_ground_truth=False)
+                     startup_timeout=0.1, publish_ground_truth=False, max_command_age=0.0)
     assert res.finished and res.bridge_counters["steps"] == 300
     assert res.safe_state == ["joint2"]
     assert res.brake_on == [0, 1]

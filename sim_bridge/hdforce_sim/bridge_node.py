@@ -62,9 +62,12 @@ A module whose command does not come within ``command_timeout`` wall seconds
 (``startup_timeout`` for the first sample in lockstep, and until the first command in real
 time) goes to the safe state: its brake engages (``Physics.set_brake(i, True)``: the rotor is held
 at its angle, the link stays on the harmonic drive's spring), its motor torque is set to 0, and
-the bridge goes on without it - never a hang. This is logged and counted (``timeouts``, and the
-joint is listed in ``safe_state``). The module stays braked for the rest of the run: a command
-that comes later releases nothing and is counted as ``ignored_braked``.
+the bridge goes on without it - never a hang. In real time the same happens to a module
+whose held command answers a sample older than ``max_command_age`` (simulation s, default
+20 ms): a controller acting on stale samples destabilizes the drive, so stale commands are a
+fault too. This is logged and counted (``timeouts``, and the joint is listed in
+``safe_state``). The module stays braked for the rest of the run: a command that comes later
+releases nothing and is counted as ``ignored_braked``.
 
 Bad input
 ---------
@@ -245,6 +248,11 @@ class SimBridgeNode(Node):
         if isinstance(decimation, bool) or not isinstance(decimation, int) or decimation < 1:
             raise _param_error("truth_decimation", f"must be an integer >= 1, got {decimation!r}")
         self.truth_decimation: int = decimation
+        max_age = self._declare(
+            "max_command_age", 0.02, "real time: a module whose held command answers a sample "
+            "older than this (simulation s) goes to the safe state; 0 = never",
+            ParameterType.PARAMETER_DOUBLE, 0.0)
+        self.max_command_age_ns: int = common.seconds_to_ns(max_age)
         self.wait_for_recorder: bool = self._declare(
             "wait_for_recorder", False, "before the first sample, wait (up to startup_timeout) "
             "until a recorder subscribes to every published topic", B)
@@ -640,6 +648,15 @@ class SimBridgeNode(Node):
                 continue
             if self.held_ns[i] != current:
                 self.counters["missing"] += 1
+                # Watchdog: a command that answers a sample older than max_command_age is
+                # worse than none (a controller acting on stale samples destabilizes the
+                # drive), so the module goes to its safe state.
+                if self.held_ns[i] >= 0 and self.max_command_age_ns > 0 and \
+                        current - self.held_ns[i] > self.max_command_age_ns:
+                    self._engage_safe_state(
+                        i, f"its commands answer samples more than "
+                           f"{self.max_command_age_ns / 1e6:g} ms old")
+                    continue
             if self.held_ns[i] >= 0:
                 tau[i] = self.cmd[i]
                 self.applied_ns[i] = self.held_ns[i]
