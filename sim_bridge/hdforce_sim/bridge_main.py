@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from types import FrameType
 from typing import Any, NoReturn
 
-from hdforce.errors import HdforceError
+from hdforce.errors import HdforceError, first_line
 from hdforce.nodes.common import ensure_local_discovery
 
 
@@ -107,12 +107,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"hdforce-sim-bridge: {exc}", file=sys.stderr)
         status = 2
     except ParameterException as exc:  # e.g. a parameter of the wrong type from --ros-args
-        text = str(exc).splitlines()[0] if str(exc) else ""
-        print(f"hdforce-sim-bridge: parameter: {type(exc).__name__}: {text}", file=sys.stderr)
+        print(f"hdforce-sim-bridge: parameter: {type(exc).__name__}: {first_line(exc)}",
+              file=sys.stderr)
         status = 2
     except Exception as exc:  # a runtime failure: one line, exit 1, never a traceback
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        print(f"hdforce-sim-bridge: runtime failure: {type(exc).__name__}: {text}",
+        print(f"hdforce-sim-bridge: runtime failure: {type(exc).__name__}: {first_line(exc)}",
               file=sys.stderr)
         status = 1
     finally:

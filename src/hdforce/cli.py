@@ -24,7 +24,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any, Protocol
 
-from hdforce.errors import HdforceError
+from hdforce.errors import HdforceError, first_line
 
 
 class Subcommand(Protocol):
@@ -150,8 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _one_line(text: str) -> str:
-    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
-    return lines[0] if lines else "(no message)"
+    return first_line(text) or "(no message)"
 
 
 if __name__ == "__main__":  # pragma: no cover

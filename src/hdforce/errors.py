@@ -8,6 +8,12 @@ without a traceback.
 from __future__ import annotations
 
 
+def first_line(exc: BaseException | str) -> str:
+    """The first non-empty line of an error's message ('' when it has none)."""
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    return lines[0] if lines else ""
+
+
 class HdforceError(Exception):
     """Base class of every error hdforce raises on purpose."""
 

@@ -254,11 +254,7 @@ def run_graph(opts: RunOptions) -> RunResult:
             while any(monitor.count_publishers(t) < 1 for t in wanted):
                 if interrupted["flag"]:
                     raise RunError("interrupted")
-                for name, proc in children:
-                    if proc.poll() is not None:
-                        raise RunError(f"{name} exited with status {proc.returncode} while "
-                                       f"starting" + (f" (see {log_dir / name}.log)"
-                                                      if log_dir else ""))
+                _check_children(children, "while starting", log_dir)
                 if time.monotonic() > deadline:
                     raise RunError(f"the joint modules did not come up within "
                                    f"{opts.startup_timeout:g} s")
@@ -278,11 +274,8 @@ def run_graph(opts: RunOptions) -> RunResult:
         while not finished():
             if interrupted["flag"]:
                 raise RunError("interrupted")
-            for name, proc in children:
-                if name != "sim_bridge" and proc.poll() is not None:
-                    raise RunError(f"{name} exited with status {proc.returncode} before the "
-                                   f"end of the run" + (f" (see {opts.log_dir / name}.log)"
-                                                        if opts.log_dir else ""))
+            _check_children([c for c in children if c[0] != "sim_bridge"],
+                            "before the end of the run", opts.log_dir)
             executor.spin_once(timeout_sec=0.05)
             if opts.probe is not None:
                 opts.probe(monitor)
@@ -294,11 +287,8 @@ def run_graph(opts: RunOptions) -> RunResult:
         progress.done()
         if bridge is not None and bridge.failure:
             raise RunError(f"sim_bridge: {bridge.failure}")
-        if not opts.in_process:
-            rc = children[-1][1].returncode
-            if rc != 0:
-                raise RunError(f"sim_bridge exited with status {rc}" + (
-                    f" (see {opts.log_dir / 'sim_bridge.log'})" if opts.log_dir else ""))
+        if not opts.in_process and children[-1][1].returncode != 0:
+            _check_children(children[-1:], "", opts.log_dir)
         record = monitor.record()
         if record.time.size == 0:
             raise RunError("no sample was recorded (did the bridge start?)")
@@ -344,6 +334,16 @@ def run_graph(opts: RunOptions) -> RunResult:
             rclpy.shutdown(context=ctx)
         for s, h in old_handlers.items():
             signal.signal(s, h)
+
+
+def _check_children(children: list[tuple[str, subprocess.Popen[bytes]]], when: str,
+                    log_dir: Path | None) -> None:
+    """RunError naming the first child that has exited (with its log file)."""
+    for name, proc in children:
+        if proc.poll() is not None:
+            where = f" (see {log_dir / name}.log)" if log_dir else ""
+            raise RunError(f"{name} exited with status {proc.returncode}"
+                           f"{' ' + when if when else ''}{where}")
 
 
 def _int(value: str | None) -> int:

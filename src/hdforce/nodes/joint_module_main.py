@@ -25,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.logging import LoggingSeverity  # type: ignore[attr-defined]
     from rclpy.signals import SignalHandlerOptions
 
+    from hdforce.errors import first_line
     from hdforce.nodes.common import ensure_local_discovery
     from hdforce.nodes.joint_module import JointModuleNode
 
@@ -66,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
             node = JointModuleNode(args.joint, args.config, args.gains, args.baseline,
                                    args.free_space)
         except Exception as exc:  # e.g. an invalid node name from --joint, a mistyped -p
-            text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            print(f"hdforce-joint-module: {type(exc).__name__}: {text}", file=sys.stderr)
+            print(f"hdforce-joint-module: {type(exc).__name__}: {first_line(exc)}",
+                  file=sys.stderr)
             return 2
         if not args.no_autostart:
             # The failure is printed once, below, as the command's one line.
@@ -84,9 +85,8 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.1)
         node.get_logger().info(node.summary())
     except Exception as exc:  # a runtime failure: one line, exit 1
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        print(f"hdforce-joint-module: runtime failure: {type(exc).__name__}: {text}",
-              file=sys.stderr)
+        print(f"hdforce-joint-module: runtime failure: {type(exc).__name__}: "
+              f"{first_line(exc)}", file=sys.stderr)
         code = 1
     finally:
         if node is not None:
