@@ -2,6 +2,14 @@
 # a frictionless slot on the wall x = 1 m (eq. 74: l1 cos q1 + l2 cos q2 - 1 = 0, with q2 the
 # absolute angle of link 2, so module 2 is a base-mounted drive; DESIGN section 5).
 # l2 = 1/cos(1) - 1 puts the paper's q(0) = (1, 1) on the wall.
+#
+# REALISTIC plant (the default): the simulated drives are not what the controllers are told.
+# Each unit's flexspline is 10 % softer than its data sheet, it has a kinematic error of about
+# 1.1 arcmin peak to peak (1x and 2x the wave-generator revolution), Dahl hysteresis, structural
+# damping and load-dependent friction inside the drive; links are 10 % heavier (a payload) and
+# the friction is higher than nominal; encoders are 17-bit (motor) / 20-bit (link) with noise and
+# give angles only. `nominal` restores the data-sheet values the controllers are told.
+# config/ideal/config_a.yaml is the paper's idealized world.
 name: config_a
 
 plant:
@@ -10,29 +18,54 @@ plant:
     - name: joint1
       mounting: serial
       gear_ratio: 100.0
-      harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
-      rotor_inertia: 3.0e-5      # kg m^2, motor side
+      harmonic_drive: {K_fo: 9.0e3, C_f: 0.01, K_go: 4.0, C_g: 2.0}   # data sheet: K_fo 1.0e4
+      rotor_inertia: 3.3e-5      # kg m^2, motor side (data sheet 3.0e-5)
       rotor_mass: 0.2            # kg
-      friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
-                 motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+      friction: {link_viscous: 0.25, link_coulomb: 0.2, motor_viscous: 1.2e-5,
+                 motor_coulomb: 1.5e-3, coulomb_velocity_scale: 0.01}
       motor_torque_limit: 1.5    # N m, motor side (150 N m at the link)
-      encoders: {motor_bits: 0, link_bits: 0}   # 0 = ideal; see config/variants for 17/20 bit
-      link: {length: 1.0, mass: 2.0, com: 0.5, inertia: 0.16666667}
+      encoders: {motor_bits: 17, link_bits: 20, motor_noise_std: 1.0e-5, link_noise_std: 2.0e-6}
+      transmission:              # plant only: never told to a controller
+        kinematic_error:         # rad, link side, vs the wave-generator angle
+          - {order: 1, amplitude: 4.0e-5, phase: 0.4}
+          - {order: 2, amplitude: 1.2e-4, phase: -0.9}
+        hysteresis: {torque: 0.8, stiffness: 5.0e4}   # N m, N m/rad: ~0.6 arcmin wide loop
+        damping: 2.0                                  # N m s/rad on the deflection rate
+        friction: {coulomb: 5.0e-4, load: 0.01}       # inside the drive, motor side
+      link: {length: 1.0, mass: 2.2, com: 0.5, inertia: 0.18333333}
     - name: joint2
       mounting: base
       gear_ratio: 100.0
-      harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
-      rotor_inertia: 3.0e-5
+      harmonic_drive: {K_fo: 9.0e3, C_f: 0.01, K_go: 4.0, C_g: 2.0}   # data sheet: K_fo 1.0e4
+      rotor_inertia: 3.3e-5
       rotor_mass: 0.2
-      friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
-                 motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+      friction: {link_viscous: 0.25, link_coulomb: 0.2, motor_viscous: 1.2e-5,
+                 motor_coulomb: 1.5e-3, coulomb_velocity_scale: 0.01}
       motor_torque_limit: 1.5
-      encoders: {motor_bits: 0, link_bits: 0}
-      link: {length: 0.85081572, mass: 1.5, com: 0.42540786, inertia: 0.09048596}
+      encoders: {motor_bits: 17, link_bits: 20, motor_noise_std: 1.0e-5, link_noise_std: 2.0e-6}
+      transmission:              # plant only: never told to a controller
+        kinematic_error:         # rad, link side, vs the wave-generator angle
+          - {order: 1, amplitude: 4.0e-5, phase: 0.4}
+          - {order: 2, amplitude: 1.2e-4, phase: -0.9}
+        hysteresis: {torque: 0.8, stiffness: 5.0e4}   # N m, N m/rad: ~0.6 arcmin wide loop
+        damping: 2.0                                  # N m s/rad on the deflection rate
+        friction: {coulomb: 5.0e-4, load: 0.01}       # inside the drive, motor side
+      link: {length: 0.85081572, mass: 1.65, com: 0.42540786, inertia: 0.09953456}
 
-# What the controllers are told; per-module overrides of the plant, e.g.
-#   nominal: {joint1: {link: {mass: 2.4}}}
-nominal: {}
+# What the controllers are told: the data sheet and the design values.
+nominal:
+  joint1:
+    harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
+    rotor_inertia: 3.0e-5
+    friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
+               motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+    link: {length: 1.0, mass: 2.0, com: 0.5, inertia: 0.16666667}
+  joint2:
+    harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
+    rotor_inertia: 3.0e-5
+    friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
+               motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+    link: {length: 0.85081572, mass: 1.5, com: 0.42540786, inertia: 0.09048596}
 
 constraint:
   type: line                     # phi = n . (p - point): the wall x = 1

@@ -2,6 +2,9 @@
 # rides on a circle about the base. The paper's constraint l1 + l2 cos q2 - 1.5 = 0 fixes the
 # relative elbow angle q2 = 2 pi / 3, which needs l1 - l2/2 = 1.5 (DESIGN section 5).
 # The paper's q(0) = (1, 1) is not on it; the nearest state on the circle is (1, 2 pi / 3).
+#
+# REALISTIC plant (the default), the same drive and sensor imperfections as config_a.yaml
+# (see there); config/ideal/config_b.yaml is the paper's idealized world.
 name: config_b
 
 plant:
@@ -10,27 +13,54 @@ plant:
     - name: joint1
       mounting: serial
       gear_ratio: 100.0
-      harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
-      rotor_inertia: 3.0e-5
+      harmonic_drive: {K_fo: 9.0e3, C_f: 0.01, K_go: 4.0, C_g: 2.0}   # data sheet: K_fo 1.0e4
+      rotor_inertia: 3.3e-5
       rotor_mass: 0.2
-      friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
-                 motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+      friction: {link_viscous: 0.25, link_coulomb: 0.2, motor_viscous: 1.2e-5,
+                 motor_coulomb: 1.5e-3, coulomb_velocity_scale: 0.01}
       motor_torque_limit: 1.5
-      encoders: {motor_bits: 0, link_bits: 0}
-      link: {length: 1.925, mass: 2.0, com: 0.9625, inertia: 0.61760417}
+      encoders: {motor_bits: 17, link_bits: 20, motor_noise_std: 1.0e-5, link_noise_std: 2.0e-6}
+      transmission:              # plant only: never told to a controller
+        kinematic_error:         # rad, link side, vs the wave-generator angle
+          - {order: 1, amplitude: 4.0e-5, phase: 0.4}
+          - {order: 2, amplitude: 1.2e-4, phase: -0.9}
+        hysteresis: {torque: 0.8, stiffness: 5.0e4}   # N m, N m/rad: ~0.6 arcmin wide loop
+        damping: 2.0                                  # N m s/rad on the deflection rate
+        friction: {coulomb: 5.0e-4, load: 0.01}       # inside the drive, motor side
+      link: {length: 1.925, mass: 2.2, com: 0.9625, inertia: 0.67936459}
     - name: joint2
       mounting: serial
       gear_ratio: 100.0
-      harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
-      rotor_inertia: 3.0e-5
+      harmonic_drive: {K_fo: 9.0e3, C_f: 0.01, K_go: 4.0, C_g: 2.0}   # data sheet: K_fo 1.0e4
+      rotor_inertia: 3.3e-5
       rotor_mass: 0.2
-      friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
-                 motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+      friction: {link_viscous: 0.25, link_coulomb: 0.2, motor_viscous: 1.2e-5,
+                 motor_coulomb: 1.5e-3, coulomb_velocity_scale: 0.01}
       motor_torque_limit: 1.5
-      encoders: {motor_bits: 0, link_bits: 0}
-      link: {length: 0.85, mass: 1.5, com: 0.425, inertia: 0.09031250}
+      encoders: {motor_bits: 17, link_bits: 20, motor_noise_std: 1.0e-5, link_noise_std: 2.0e-6}
+      transmission:              # plant only: never told to a controller
+        kinematic_error:         # rad, link side, vs the wave-generator angle
+          - {order: 1, amplitude: 4.0e-5, phase: 0.4}
+          - {order: 2, amplitude: 1.2e-4, phase: -0.9}
+        hysteresis: {torque: 0.8, stiffness: 5.0e4}   # N m, N m/rad: ~0.6 arcmin wide loop
+        damping: 2.0                                  # N m s/rad on the deflection rate
+        friction: {coulomb: 5.0e-4, load: 0.01}       # inside the drive, motor side
+      link: {length: 0.85, mass: 1.65, com: 0.425, inertia: 0.09934375}
 
-nominal: {}
+# What the controllers are told: the data sheet and the design values.
+nominal:
+  joint1:
+    harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
+    rotor_inertia: 3.0e-5
+    friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
+               motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+    link: {length: 1.925, mass: 2.0, com: 0.9625, inertia: 0.61760417}
+  joint2:
+    harmonic_drive: {K_fo: 1.0e4, C_f: 0.01, K_go: 4.0, C_g: 2.0}
+    rotor_inertia: 3.0e-5
+    friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
+               motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
+    link: {length: 0.85, mass: 1.5, com: 0.425, inertia: 0.09031250}
 
 constraint:
   type: joint_cosine             # phi = 0.425 + 0.85 cos(q2) = l1 + l2 cos q2 - 1.5

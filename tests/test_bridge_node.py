@@ -58,8 +58,11 @@ def mismatched_config() -> Config:
 class Recorder(Node):
     """Collects every encoder message and the joint ground truth."""
 
-    def __init__(self, names: Sequence[str], context: Context) -> None:
+    def __init__(self, names: Sequence[str], context: Context,
+                 velocities: bool = False) -> None:
         super().__init__("recorder", context=context)
+        #: Whether the encoders are configured to publish velocities.
+        self.velocities = velocities
         self.encoders: dict[str, list[tuple[int, float, float]]] = {}
         self.truth: list[tuple[int, list[float], list[float], list[float]]] = []
         self.drive: list[tuple[int, list[float]]] = []
@@ -106,8 +109,11 @@ class Recorder(Node):
     def _enc(self, topic: str) -> Callable[[JointState], None]:
         def cb(msg: JointState) -> None:
             assert len(msg.effort) == 0, "encoder messages carry no effort"
+            assert len(msg.velocity) == (1 if self.velocities else 0), \
+                "encoders give angles only unless encoders.publish_velocity"
             self.encoders[topic].append(
-                (common.stamp_ns(msg), float(msg.position[0]), float(msg.velocity[0])))
+                (common.stamp_ns(msg), float(msg.position[0]),
+                 float(msg.velocity[0]) if msg.velocity else math.nan))
         return cb
 
     def _truth(self, msg: JointState) -> None:
@@ -139,7 +145,7 @@ def run_bridge(config: Config, controllers: Callable[[Context], list[Node]], *,
     nodes: list[Node] = []
     try:
         bridge = SimBridgeNode(config, context=ctx, **bridge_kw)
-        rec = Recorder(bridge.names, ctx)
+        rec = Recorder(bridge.names, ctx, velocities=any(bridge.physics.publishes_velocity))
         ctrls = controllers(ctx)
         nodes = [bridge, rec, *ctrls]
         ex = make_executor(ctx, nodes)

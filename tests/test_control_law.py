@@ -50,7 +50,8 @@ def test_commands_saturate_and_stay_finite() -> None:
     limit = cfg.nominal.module("joint1").motor_torque_limit
     # a huge position error
     for k in range(50):
-        c = law.update(ModuleSample(k * 1e-3, 100.0 * 2.5, 0.0, 2.5, 0.0), 1e-3)
+        c = law.update(ModuleSample(k * 1e-3, motor_angle=100.0 * 2.5, link_angle=2.5,
+                                    motor_velocity=0.0, link_velocity=0.0), 1e-3)
         assert math.isfinite(c.motor_torque)
         assert abs(c.motor_torque) <= limit
     assert c.telemetry.saturated == 1.0

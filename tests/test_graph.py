@@ -1,8 +1,9 @@
 """Tier 2 and 3: the whole graph — bridge and joint modules — in one process and across processes.
 
-Short runs of the paper's configurations (smooth start shortened to 0.5 s) that assert tracking
-against the simulator's ground truth, and the decentralization of the graph: every joint node
-subscribes to its own two encoder topics only.
+Short runs of the paper's configurations in its idealized world (config/ideal/; smooth start
+shortened to 0.5 s) that assert tracking against the simulator's ground truth, and the
+decentralization of the graph: every joint node subscribes to its own two encoder topics only.
+The realistic plant's run is in tests/test_graph_realistic.py.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def _check_tracking(m: dict[str, Any], duration: float) -> None:
 
 
 def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
-    cfg = _short("config/config_b.yaml", tmp_path)
+    cfg = _short("config/ideal/config_b.yaml", tmp_path)
     m = _run(cfg, 2.0, True, tmp_path)
     assert m["loop"]["processes"] == 1
     _check_tracking(m, 2.0)
@@ -67,7 +68,7 @@ def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
 
 @pytest.mark.e2e
 def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> None:
-    cfg = _short("config/config_a.yaml", tmp_path)
+    cfg = _short("config/ideal/config_a.yaml", tmp_path)
     seen: dict[str, set[str]] = {}
     nodes: set[str] = set()
     modules = {f"{j}_module": j for j in cfg.joint_names}
@@ -95,7 +96,7 @@ def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> N
 def test_a_child_that_dies_ends_the_run_with_one_line(tmp_path: Path) -> None:
     from hdforce.nodes.graph import RunError, RunOptions, run_graph
 
-    cfg = _short("config/config_b.yaml", tmp_path)
+    cfg = _short("config/ideal/config_b.yaml", tmp_path)
     # a gains file that does not parse: every joint module exits 2 at configure
     bad = tmp_path / "bad_gains.yaml"
     bad.write_text("not: [a, gains, file\n")

@@ -18,6 +18,7 @@ from hdforce_sim.physics import Physics
 
 from hdforce.config import Config, load_config, parse_config
 from hdforce.errors import ConfigError, SimulationError
+from hdforce.harmonic_drive import Compliance
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,42 +104,68 @@ def test_bad_configurations_raise_one_line_errors() -> None:
         parse_config(raw, "bad.yaml")
 
 
-def _random_states(ph: Physics, rng: np.random.Generator, count: int) -> list[Any]:
+def _random_states(ph: Physics, rng: np.random.Generator,
+                   count: int) -> list[tuple[Any, Any, Any]]:
     b = ph.built
     out = []
-    comp = ph.compliances
+    limits = [Compliance(m.harmonic_drive, m.gear_ratio) for m in ph.config.plant.modules]
     for k in range(count):
         qpos = rng.uniform(-3, 3, ph.model.nq)
         qvel = rng.uniform(-5, 5, ph.model.nv)
+        act = rng.uniform(-0.5, 0.5, ph.model.na)
         q = b.chain.module_from_relative(qpos[b.link_qadr])
         # deflections up to beyond the model limit (linear continuation)
         scale = 1.3 if k % 3 == 0 else 0.9
         delta = np.array([c.deflection(c.tau_model_limit) * scale * rng.uniform(-1, 1)
-                          for c in comp])
+                          for c in limits])
         qpos[b.rotor_qadr] = ph.gear_ratios * (q + delta)
-        out.append((qpos, qvel))
+        out.append((qpos, qvel, act))
     return out
 
 
+def _with_drive_effects(cfg: Config) -> Config:
+    """Every plant-only drive effect on, with a catalog spring on every other module."""
+    raw = copy.deepcopy(cfg.raw)
+    for i, m in enumerate(raw["plant"]["modules"]):
+        m["transmission"] = {
+            "compliance": "catalog" if i % 2 else "paper",
+            "catalog": {"K1": 6.7e3, "K2": 1.1e4, "K3": 1.2e4, "T1": 2.9, "T2": 10.8},
+            "kinematic_error": [{"order": 1, "amplitude": 5e-5, "phase": 0.3},
+                                {"order": 2, "amplitude": 1.2e-4, "phase": -1.0}],
+            "hysteresis": {"torque": 0.8, "stiffness": 5e4},
+            "damping": 3.0, "friction": {"coulomb": 2e-3, "load": 0.01}}
+    return parse_config(raw, "effects.yaml")
+
+
 @pytest.mark.skipif(passive.backend().kind != "c", reason="no C compiler")
-@pytest.mark.parametrize("n,mount", [(2, ["serial", "base"]), (6, None)])
-def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | None) -> None:
+@pytest.mark.parametrize("n,mount,effects", [(2, ["serial", "base"], False), (6, None, False),
+                                             (2, ["serial", "base"], True), (3, None, True)])
+def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | None,
+                                                     effects: bool) -> None:
     cfg = _chain_config(n, mountings=mount)
+    if effects:
+        cfg = _with_drive_effects(cfg)
     ph = Physics(cfg)
     ph.set_brake(1, True)
     assert (Path(hdforce_sim.__file__).parent / "passive.c").is_file()
     be = passive.backend()
     py = passive.python_evaluator()
-    for qpos, qvel in _random_states(ph, np.random.default_rng(11), 60):
-        fc, tc = be.eval(ph.params, qpos, qvel, ph.model.nv, n)
-        fp, tp = py(ph.params, qpos, qvel, ph.model.nv, n)
+    paper = [Compliance(m.harmonic_drive, m.gear_ratio) for m in cfg.plant.modules]
+    for qpos, qvel, act in _random_states(ph, np.random.default_rng(11), 60):
+        fc, tc = be.eval(ph.params, qpos, qvel, act, ph.model.nv, n)
+        fp, tp = py(ph.params, qpos, qvel, act, ph.model.nv, n)
         np.testing.assert_allclose(fc, fp, rtol=0, atol=1e-12 * max(1.0, np.abs(fp).max()))
         np.testing.assert_allclose(tc, tp, rtol=0, atol=1e-12 * max(1.0, np.abs(tp).max()))
-        comp = ph.compliances
-        dl = qpos[ph.built.rotor_qadr] / ph.gear_ratios - ph.built.chain.module_from_relative(
-            qpos[ph.built.link_qadr])
-        want = [c.simulator_torque(float(x)) for c, x in zip(comp, dl, strict=True)]
-        np.testing.assert_allclose(tc, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()))
+        if not effects:
+            # Every effect off: the simulator's own spring is the paper's law exactly (the
+            # controllers' implementation, hdforce.harmonic_drive, is the reference here).
+            assert ph.model.na == 0
+            dl = qpos[ph.built.rotor_qadr] / ph.gear_ratios \
+                - ph.built.chain.module_from_relative(qpos[ph.built.link_qadr])
+            want = [c.simulator_torque(float(x)) for c, x in zip(paper, dl, strict=True)]
+            np.testing.assert_allclose(tc[:, 0], want, rtol=0,
+                                       atol=1e-12 * max(1.0, np.abs(want).max()))
+            np.testing.assert_array_equal(tc[:, 2:], 0.0)
     ph.close()
 
 
@@ -157,7 +184,7 @@ def _noisy_config() -> Config:
     raw = _raw()
     for m in raw["plant"]["modules"]:
         m["encoders"] = {"motor_bits": 17, "link_bits": 20, "motor_noise_std": 1e-4,
-                         "link_noise_std": 2e-6}
+                         "link_noise_std": 2e-6, "publish_velocity": True}
     return parse_config(raw, "noisy")
 
 

@@ -9,9 +9,10 @@ Topics (DESIGN §2; names from :mod:`hdforce.nodes.common`)
 Per joint module ``<joint>``:
 
 ``/<joint>/motor_encoder`` (sensor_msgs/JointState, published)
-    name = [joint], position = [motor angle] (rad, before the gear), velocity = [rad/s]; no effort.
+    name = [joint], position = [motor angle] (rad, before the gear); velocity empty (a real
+    encoder gives angles; ``[rad/s]`` only with ``encoders.publish_velocity``); no effort.
 ``/<joint>/link_encoder`` (sensor_msgs/JointState, published)
-    name = [joint], position = [link angle] (rad), velocity = [rad/s]; no effort. The pair of
+    name = [joint], position = [link angle] (rad), velocity as above; no effort. The pair of
     one sample carries the same ``header.stamp`` = simulation time of the sample.
 ``/<joint>/effort_command`` (sensor_msgs/JointState, subscribed)
     name = [joint], effort = [motor torque] (N·m, motor side), stamp = the stamp of the sample it
@@ -25,8 +26,13 @@ Simulation-wide (published; for the recorder and the report, never for controlle
     name = joints, position = true module angles (rad), velocity (rad/s), effort = true
     transmitted joint torques (N·m, link side).
 ``/sim/drive_truth`` (sensor_msgs/JointState)
-    position = true harmonic-drive deflection (rad, link side), effort = the applied
-    (saturated) motor torques (N·m, motor side).
+    position = true harmonic-drive deflection (rad, link side, kinematic error included),
+    effort = the applied (saturated) motor torques (N·m, motor side).
+``/sim/drive_parts`` (sensor_msgs/JointState)
+    The transmitted torque's causes, per joint: name = ``<joint>/<part>`` for the parts
+    ``spring_torque``, ``hysteresis_torque``, ``damping_torque`` (N·m, link side),
+    ``kinematic_error`` (rad), ``motor_angle`` (rad, true), ``link_angle`` (rad, true), in
+    ``position``.
 ``/sim/constraint_torque`` (sensor_msgs/JointState)
     effort = τ_c = J_Φᵀ f in module coordinates (N·m).
 ``/sim/constraint_force`` (geometry_msgs/Vector3Stamped)
@@ -307,6 +313,8 @@ class SimBridgeNode(Node):
         self.pub_clock = self._pub(Clock, common.CLOCK_TOPIC, tq)
         self.pub_joint_truth = self._pub(JointState, common.JOINT_TRUTH_TOPIC, tq)
         self.pub_drive_truth = self._pub(JointState, common.DRIVE_TRUTH_TOPIC, tq)
+        self.pub_drive_parts = self._pub(JointState, common.DRIVE_PARTS_TOPIC, tq)
+        self._drive_part_names = [f"{j}/{p}" for j in self.names for p in common.DRIVE_PARTS]
         self.pub_tau_c = self._pub(JointState, common.CONSTRAINT_TORQUE_TOPIC, tq)
         self.pub_f = self._pub(Vector3Stamped, common.CONSTRAINT_FORCE_TOPIC, tq)
         self.pub_contact = self._pub(WrenchStamped, common.CONTACT_FORCE_TOPIC, tq)
@@ -353,16 +361,18 @@ class SimBridgeNode(Node):
             s = self.physics.sample()
             ma, mv = s.motor_angle.tolist(), s.motor_velocity.tolist()
             la, lv = s.link_angle.tolist(), s.link_velocity.tolist()
+            with_velocity = self.physics.publishes_velocity
             for i in range(self.n):
                 # Preallocated messages (rclpy serializes at publish, so reuse is safe).
+                # Angles only, unless the ideal reproduction asks for the true velocities.
                 m = self._msg_motor[i]
                 common.set_stamp(m.header.stamp, ns)
                 m.position = [ma[i]]
-                m.velocity = [mv[i]]
+                m.velocity = [mv[i]] if with_velocity[i] else []
                 m = self._msg_link[i]
                 common.set_stamp(m.header.stamp, ns)
                 m.position = [la[i]]
-                m.velocity = [lv[i]]
+                m.velocity = [lv[i]] if with_velocity[i] else []
             common.set_stamp(self._clock_msg.clock, ns)
         for i in range(self.n):
             self.pub_motor[i].publish(self._msg_motor[i])
@@ -385,6 +395,10 @@ class SimBridgeNode(Node):
             ns, names, g.link_angle.tolist(), g.link_velocity.tolist(), g.joint_torque.tolist()))
         self.pub_drive_truth.publish(common.joint_state(
             ns, names, position=g.deflection.tolist(), effort=g.motor_torque.tolist()))
+        parts = np.stack([g.spring_torque, g.hysteresis_torque, g.damping_torque,
+                          g.kinematic_error, g.motor_angle, g.link_angle], axis=1)
+        self.pub_drive_parts.publish(common.joint_state(
+            ns, self._drive_part_names, position=parts.ravel().tolist()))
         self.pub_tau_c.publish(common.joint_state(ns, names,
                                                   effort=g.constraint_torque.tolist()))
         f = Vector3Stamped()
@@ -555,7 +569,8 @@ class SimBridgeNode(Node):
         """Every published topic has its recorder (and each encoder topic its module too)."""
         pubs = [self.pub_clock, self.pub_status]
         if self.publish_ground_truth:
-            pubs += [self.pub_joint_truth, self.pub_drive_truth, self.pub_tau_c, self.pub_f,
+            pubs += [self.pub_joint_truth, self.pub_drive_truth, self.pub_drive_parts,
+                     self.pub_tau_c, self.pub_f,
                      self.pub_contact, self.pub_ee]
         if any(p.get_subscription_count() < 1 for p in pubs):
             return False

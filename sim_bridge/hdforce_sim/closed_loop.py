@@ -52,6 +52,8 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
     f = np.zeros(steps)
     tau_hat = np.zeros((steps, n))
     motor = np.zeros((steps, n))
+    qdot = np.zeros((steps, n))
+    parts = np.zeros((steps, n, 6))
     tele = {j: np.zeros((steps, len(fields))) for j in names}
     cmd = np.zeros(n)
     try:
@@ -69,6 +71,9 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
                 tau_hat[k, i] = c.telemetry.tau_hat
             t[k] = s.stamp
             q[k] = gt.link_angle
+            qdot[k] = gt.link_velocity
+            parts[k] = np.stack([gt.spring_torque, gt.hysteresis_torque, gt.damping_torque,
+                                 gt.kinematic_error, gt.motor_angle, gt.link_angle], axis=1)
             tau[k] = gt.joint_torque
             f[k] = gt.constraint_force
             motor[k] = physics.set_motor_torques(cmd)
@@ -79,7 +84,7 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
         physics.close()
     return RunRecord(names=names, time=t, link_angle=q, joint_torque=tau, constraint_force=f,
                      tau_hat=tau_hat, motor_torque=motor, telemetry=tele,
-                     telemetry_fields=fields)
+                     telemetry_fields=fields, link_velocity=qdot, drive_parts=parts)
 
 
 def baseline_from(config: Config, record: RunRecord) -> FreeSpaceBaseline:

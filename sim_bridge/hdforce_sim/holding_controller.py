@@ -93,6 +93,7 @@ class HoldingController(Node):
         self._last_cmd = 0.0
         self.answered = 0
         self.repeats = 0
+        self._last_motor_angle: float | None = None
         qos = common.CONTROL_QOS
         self.pub = self.create_publisher(JointState, common.effort_command_topic(joint), qos,
                                          event_callbacks=common.QUIET_PUBLISHER)
@@ -108,10 +109,12 @@ class HoldingController(Node):
         self._on_reading(self._link, msg)
 
     def _on_reading(self, store: dict[int, tuple[float, float]], msg: JointState) -> None:
-        if len(msg.position) != 1 or len(msg.velocity) != 1:
+        if len(msg.position) != 1 or len(msg.velocity) > 1:
             return
         ns = common.stamp_ns(msg)
-        store[ns] = (float(msg.position[0]), float(msg.velocity[0]))
+        # Encoders give angles only by default: NaN velocity, differenced in _answer.
+        vel = float(msg.velocity[0]) if msg.velocity else math.nan
+        store[ns] = (float(msg.position[0]), vel)
         if ns in self._motor and ns in self._link:
             motor = self._motor.pop(ns)
             link = self._link.pop(ns)
@@ -137,7 +140,12 @@ class HoldingController(Node):
         elif ns < self._last_ns:
             return
         else:
-            tau = self.command(motor[0], motor[1], link[0])
+            w = motor[1]
+            if math.isnan(w):
+                prev = self._last_motor_angle
+                w = 0.0 if prev is None else (motor[0] - prev) / self.dt
+            self._last_motor_angle = motor[0]
+            tau = self.command(motor[0], w, link[0])
             self._last_ns = ns
             self._last_cmd = tau
             self.answered += 1

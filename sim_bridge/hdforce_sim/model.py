@@ -15,6 +15,9 @@ Layout (planar, x-y plane, every hinge axis z, gravity ``config.plant.gravity``)
   (:mod:`hdforce_sim.passive`), not by MuJoCo elements.
 * A motor actuator ``<name>/motor`` (gear 1, motor-side torque, unlimited: saturation is done
   by :class:`hdforce_sim.physics.Physics`) on each rotor hinge.
+* For a module whose drive has hysteresis, an actuator ``<name>/hysteresis`` with user dynamics
+  and no force (gain 0): its activation is the Dahl hysteresis torque, integrated by RK4 from
+  ``mjcb_act_dyn`` (:mod:`hdforce_sim.passive`).
 * Site ``end_effector`` at the end of the last link.
 * Constraint (bilateral, frictionless, DESIGN §5):
   ``line``: a light slider body (1e-3 kg, gravity compensated) on a slide joint along the line,
@@ -37,10 +40,10 @@ from numpy.typing import NDArray
 
 from hdforce.config import Config
 from hdforce.errors import SimulationError
-from hdforce.harmonic_drive import Compliance
 from hdforce.kinematics import ConstraintFunction, PlanarChain
 
-from .passive import MAXN, PassiveParams, callback_suspended
+from .drive import CatalogSpring, PaperSpring, Spring, spring_of
+from .passive import MAXH, MAXN, PassiveParams, callback_suspended
 
 IntArray = NDArray[np.int64]
 
@@ -69,6 +72,8 @@ class BuiltModel:
         qpos / qvel addresses of each module's rotor and link hinges.
     actuator : (n,) int array
         Actuator id of each module's motor.
+    hysteresis_actuator, hysteresis_adr : (n,) int arrays
+        Actuator id and activation address of each module's hysteresis state, -1 for none.
     slider_qadr, slider_dadr : int
         Address of the slider's joint, -1 without one.
     ee_site : int
@@ -86,6 +91,8 @@ class BuiltModel:
     link_qadr: IntArray
     link_dadr: IntArray
     actuator: IntArray
+    hysteresis_actuator: IntArray
+    hysteresis_adr: IntArray
     slider_qadr: int
     slider_dadr: int
     ee_site: int
@@ -152,6 +159,12 @@ def build_model(config: Config, constrained: bool = True) -> BuiltModel:
         act = spec.add_actuator(name=f"{mod.name}/motor", target=f"{mod.name}/rotor",
                                 trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.gainprm[0] = 1.0
+        if mod.transmission.hysteresis.torque > 0.0:
+            hys = spec.add_actuator(name=f"{mod.name}/hysteresis", target=f"{mod.name}/rotor",
+                                    trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            hys.dyntype = mujoco.mjtDyn.mjDYN_USER
+            hys.actdim = 1
+            hys.gainprm[0] = 0.0
         parent = link
         prev_length = ln.length
     parent.add_site(name="end_effector", pos=[prev_length, 0.0, 0.0])
@@ -219,6 +232,9 @@ def build_model(config: Config, constrained: bool = True) -> BuiltModel:
     lnk = [jnt(f"{m}/link") for m in names]
     acts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{m}/motor")
             for m in names]
+    hys_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{m}/hysteresis")
+               for m in names]
+    hys_adr = [int(model.actuator_actadr[a]) if a >= 0 else -1 for a in hys_ids]
     sq, sd = -1, -1
     if ctype in ("line", "circle"):
         sq, sd = jnt("slider/slide" if ctype == "line" else "slider/arm")
@@ -229,14 +245,16 @@ def build_model(config: Config, constrained: bool = True) -> BuiltModel:
         link_qadr=np.array([a for a, _ in lnk], dtype=np.int64),
         link_dadr=np.array([b for _, b in lnk], dtype=np.int64),
         actuator=np.array(acts, dtype=np.int64),
+        hysteresis_actuator=np.array(hys_ids, dtype=np.int64),
+        hysteresis_adr=np.array(hys_adr, dtype=np.int64),
         slider_qadr=sq, slider_dadr=sd,
         ee_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
         cosine_angle=cosine_angle)
 
 
-def compliances(config: Config) -> tuple[Compliance, ...]:
-    """Each module's true compliance law (``config.plant``)."""
-    return tuple(Compliance(m.harmonic_drive, m.gear_ratio) for m in config.plant.modules)
+def springs(config: Config) -> tuple[Spring, ...]:
+    """Each module's true spring law (``config.plant``, the simulator's own model)."""
+    return tuple(spring_of(m) for m in config.plant.modules)
 
 
 def make_params(config: Config, built: BuiltModel) -> PassiveParams:
@@ -250,7 +268,8 @@ def make_params(config: Config, built: BuiltModel) -> PassiveParams:
     n = len(robot.modules)
     p.n = n
     omega_b = BRAKE_OMEGA_DT / config.simulation.physics_dt
-    for i, (mod, comp) in enumerate(zip(robot.modules, compliances(config), strict=True)):
+    p.hys_rate_max = 1.0 / config.simulation.physics_dt
+    for i, (mod, spring) in enumerate(zip(robot.modules, springs(config), strict=True)):
         p.rotor_qadr[i] = int(built.rotor_qadr[i])
         p.rotor_dadr[i] = int(built.rotor_dadr[i])
         p.link_qadr[i] = int(built.link_qadr[i])
@@ -260,9 +279,30 @@ def make_params(config: Config, built: BuiltModel) -> PassiveParams:
         hd = mod.harmonic_drive
         p.N[i] = mod.gear_ratio
         p.K_fo[i], p.C_f[i], p.K_go[i], p.C_g[i] = hd.K_fo, hd.C_f, hd.K_go, hd.C_g
-        p.tau_lim[i] = comp.tau_model_limit
-        p.d_lim[i] = comp.deflection(comp.tau_model_limit)
-        p.k_end[i] = comp.stiffness(comp.tau_model_limit)
+        paper = PaperSpring.from_params(hd, mod.gear_ratio)
+        p.tau_lim[i] = paper.torque_limit
+        p.d_lim[i] = paper.deflection(paper.torque_limit)
+        p.k_end[i] = paper.stiffness(paper.torque_limit)
+        tr = mod.transmission
+        p.spring_type[i] = 1 if isinstance(spring, CatalogSpring) else 0
+        if isinstance(spring, CatalogSpring):
+            p.cat_K1[i], p.cat_K2[i], p.cat_K3[i] = spring.K1, spring.K2, spring.K3
+            p.cat_T1[i], p.cat_T2[i] = spring.T1, spring.T2
+        if len(tr.kinematic_error) > MAXH:
+            raise SimulationError(f"{config.path}: plant.modules[{i}].transmission."
+                                  f"kinematic_error: at most {MAXH} harmonics")
+        p.ke_n[i] = len(tr.kinematic_error)
+        for k, h in enumerate(tr.kinematic_error):
+            p.ke_order[i * MAXH + k] = float(h.order)
+            p.ke_amp[i * MAXH + k] = h.amplitude
+            p.ke_phase[i * MAXH + k] = h.phase
+        p.damping[i] = tr.damping
+        p.drive_coulomb[i] = tr.friction.coulomb
+        p.drive_load[i] = tr.friction.load
+        p.hys_act[i] = int(built.hysteresis_actuator[i])
+        p.hys_adr[i] = int(built.hysteresis_adr[i])
+        p.hys_tau[i] = tr.hysteresis.torque if tr.hysteresis.torque > 0.0 else 1.0
+        p.hys_sigma[i] = tr.hysteresis.stiffness
         fr = mod.friction
         p.link_viscous[i], p.link_coulomb[i] = fr.link_viscous, fr.link_coulomb
         p.motor_viscous[i], p.motor_coulomb[i] = fr.motor_viscous, fr.motor_coulomb

@@ -12,13 +12,25 @@ it cannot be built).
 registers its :class:`PassiveParams` under its ``mjModel`` pointer, and the callback does nothing
 for a model that is not registered. One process uses one backend.
 
+This is the simulator's own drive model (the plant): it imports nothing of the controllers'.
 What the callback adds to ``qfrc_passive`` (see ``passive.c``), per module ``i``:
 
-* deflection ``delta_i = theta_m_i / N_i - q_i`` with ``q = T r`` (module from relative angles);
-* transmitted torque ``tau_i = Compliance.simulator_torque(delta_i)`` (N·m, link side);
-* rotor: ``-tau_i / N_i - b_m w_i - c_m tanh(w_i / s_i)`` minus the brake's
+* kinematic error ``ke_i = Σ_k a_k sin(o_k theta_m_i + p_k)`` (rad, link side);
+* deflection ``delta_i = theta_m_i / N_i + ke_i - q_i`` with ``q = T r`` (module from relative
+  angles), and its rate;
+* transmitted torque ``tau_i = spring(delta_i) + z_i + c_t delta_dot_i`` (N·m, link side), the
+  spring being the paper's law (:class:`hdforce_sim.drive.PaperSpring`) or the catalog's
+  piecewise-linear curve (:class:`hdforce_sim.drive.CatalogSpring`), ``z_i`` the Dahl hysteresis
+  state (an actuator activation with user dynamics, ``mjcb_act_dyn``, so that RK4 integrates it
+  with the rest of the state) and ``c_t`` the structural damping;
+* rotor: ``-tau_i / N_i - tau_i dke/dtheta - b_m w_i - c_m tanh(w_i / S_i)
+  - (c_d + mu |tau_i| / N_i) tanh(w_i / S_i)`` minus the brake's
   ``k_b (theta_m_i - theta_b_i) + c_b w_i`` when engaged;
-* links: ``Q_r = Tᵀ Q_q`` with ``Q_q,i = tau_i - b_l v_i - c_l tanh(v_i / s_i)``.
+* links: ``Q_r = Tᵀ Q_q`` with ``Q_q,i = tau_i - b_l v_i - c_l tanh(v_i / s_i)``;
+* hysteresis: ``dz_i/dt = sigma_h (delta_dot_i - |delta_dot_i| z_i / tau_h)``, i.e.
+  ``r (tau_h sign(delta_dot_i) - z_i)`` with the relaxation rate ``r = sigma_h |delta_dot_i| /
+  tau_h`` capped at ``1 / physics_dt``: a fast stroke (a rotor stopped by its brake) made the
+  equation too stiff for RK4 and diverged (measured); capped, z still settles within a step.
 """
 
 from __future__ import annotations
@@ -46,12 +58,17 @@ _LOG = logging.getLogger(__name__)
 
 #: Largest number of modules per model (HDF_MAXN in passive.c).
 MAXN = 16
+#: Largest number of kinematic-error harmonics per module (HDF_MAXH in passive.c).
+MAXH = 4
+#: Per-module entries of the torque breakdown: tau, spring, hysteresis, damping, kinematic error.
+PARTS = 5
 
 _SOURCE = Path(__file__).with_name("passive.c")
 _ENV = "HDFORCE_SIM_PASSIVE"
 
 _I = ctypes.c_int * MAXN
 _D = ctypes.c_double * MAXN
+_DH = ctypes.c_double * (MAXN * MAXH)
 
 
 class PassiveParams(ctypes.Structure):
@@ -87,6 +104,24 @@ class PassiveParams(ctypes.Structure):
         ("brake_angle", _D),
         ("brake_k", _D),
         ("brake_c", _D),
+        ("spring_type", _I),
+        ("cat_K1", _D),
+        ("cat_K2", _D),
+        ("cat_K3", _D),
+        ("cat_T1", _D),
+        ("cat_T2", _D),
+        ("ke_n", _I),
+        ("ke_order", _DH),
+        ("ke_amp", _DH),
+        ("ke_phase", _DH),
+        ("damping", _D),
+        ("drive_coulomb", _D),
+        ("drive_load", _D),
+        ("hys_act", _I),
+        ("hys_adr", _I),
+        ("hys_tau", _D),
+        ("hys_sigma", _D),
+        ("hys_rate_max", ctypes.c_double),
     ]
 
 
@@ -125,18 +160,55 @@ def _torque_from_deflection(p: PassiveParams, i: int, delta: float) -> float:
     return s * tau
 
 
+def _catalog_torque(p: PassiveParams, i: int, delta: float) -> float:
+    a = abs(delta)
+    d1 = p.cat_T1[i] / p.cat_K1[i]
+    d2 = d1 + (p.cat_T2[i] - p.cat_T1[i]) / p.cat_K2[i]
+    if a <= d1:
+        t = p.cat_K1[i] * a
+    elif a <= d2:
+        t = p.cat_T1[i] + p.cat_K2[i] * (a - d1)
+    else:
+        t = p.cat_T2[i] + p.cat_K3[i] * (a - d2)
+    return math.copysign(t, delta)
+
+
 def simulator_torque_python(p: PassiveParams, i: int, delta: float) -> float:
-    """``Compliance.simulator_torque`` of module ``i`` from the registered parameters (N·m)."""
+    """Module ``i``'s spring torque at deflection ``delta`` (N·m), as ``hdf_simulator_torque``."""
+    if p.spring_type[i] == 1:
+        return _catalog_torque(p, i, delta)
     if abs(delta) <= p.d_lim[i]:
         return _torque_from_deflection(p, i, delta)
     return math.copysign(p.tau_lim[i] + p.k_end[i] * (abs(delta) - p.d_lim[i]), delta)
 
 
-def eval_python(p: PassiveParams, qpos: np.ndarray, qvel: np.ndarray, qfrc: np.ndarray,
-                tau_out: np.ndarray | None = None) -> None:
-    """Add the passive forces at ``(qpos, qvel)`` to ``qfrc`` (nv,), as ``hdf_eval`` does.
+def _deflection_state(p: PassiveParams, i: int, qpos: Any,
+                      qvel: Any) -> tuple[float, float, float, float]:
+    """(delta, delta_dot, ke, dke/dtheta) of module ``i``."""
+    q = 0.0
+    v = 0.0
+    for j in range(p.n):
+        q += p.T[i * MAXN + j] * qpos[p.link_qadr[j]]
+        v += p.T[i * MAXN + j] * qvel[p.link_dadr[j]]
+    th = float(qpos[p.rotor_qadr[i]])
+    w = float(qvel[p.rotor_dadr[i]])
+    ke = 0.0
+    dke = 0.0
+    for k in range(p.ke_n[i]):
+        o = p.ke_order[i * MAXH + k]
+        a = p.ke_amp[i * MAXH + k]
+        arg = o * th + p.ke_phase[i * MAXH + k]
+        ke += a * math.sin(arg)
+        dke += a * o * math.cos(arg)
+    return th / p.N[i] + ke - q, w * (1.0 / p.N[i] + dke) - v, ke, dke
 
-    ``tau_out`` (n,), when given, receives the transmitted torques (N·m, link side).
+
+def eval_python(p: PassiveParams, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray | None,
+                qfrc: np.ndarray, parts: np.ndarray | None = None) -> None:
+    """Add the passive forces at ``(qpos, qvel, act)`` to ``qfrc`` (nv,), as ``hdf_eval`` does.
+
+    ``parts`` (5 n,), when given, receives per module [tau, spring torque, hysteresis torque,
+    damping torque, kinematic error] (N·m, N·m, N·m, N·m, rad).
     """
     n = p.n
     stride = MAXN
@@ -149,12 +221,17 @@ def eval_python(p: PassiveParams, qpos: np.ndarray, qvel: np.ndarray, qfrc: np.n
             v += p.T[i * stride + j] * qvel[p.link_dadr[j]]
         th = float(qpos[p.rotor_qadr[i]])
         w = float(qvel[p.rotor_dadr[i]])
-        tau = simulator_torque_python(p, i, th / p.N[i] - q)
-        if tau_out is not None:
-            tau_out[i] = tau
+        delta, ddelta, ke, dke = _deflection_state(p, i, qpos, qvel)
+        tau_s = simulator_torque_python(p, i, delta)
+        z = float(act[p.hys_adr[i]]) if (p.hys_adr[i] >= 0 and act is not None) else 0.0
+        tau_d = p.damping[i] * ddelta
+        tau = tau_s + z + tau_d
+        if parts is not None:
+            parts[PARTS * i:PARTS * i + PARTS] = (tau, tau_s, z, tau_d, ke)
         s = p.vscale[i]
-        fr = -tau / p.N[i] - p.motor_viscous[i] * w \
-            - p.motor_coulomb[i] * math.tanh(w / p.mvscale[i])
+        sm = math.tanh(w / p.mvscale[i])
+        fr = -tau / p.N[i] - tau * dke - p.motor_viscous[i] * w - p.motor_coulomb[i] * sm \
+            - (p.drive_coulomb[i] + p.drive_load[i] * abs(tau) / p.N[i]) * sm
         if p.brake_on[i]:
             fr -= p.brake_k[i] * (th - p.brake_angle[i]) + p.brake_c[i] * w
         qfrc[p.rotor_dadr[i]] += fr
@@ -164,6 +241,16 @@ def eval_python(p: PassiveParams, qpos: np.ndarray, qvel: np.ndarray, qfrc: np.n
         for i in range(n):
             Qr += p.T[i * stride + j] * Qq[i]
         qfrc[p.link_dadr[j]] += Qr
+
+
+def hysteresis_rate_python(p: PassiveParams, i: int, qpos: Any, qvel: Any, act: Any) -> float:
+    """dz/dt of module ``i``'s hysteresis state, as ``hdf_hysteresis_rate``."""
+    _, ddelta, _, _ = _deflection_state(p, i, qpos, qvel)
+    z = float(act[p.hys_adr[i]])
+    r = p.hys_sigma[i] * abs(ddelta) / p.hys_tau[i]
+    if r <= p.hys_rate_max:
+        return float(p.hys_sigma[i] * (ddelta - abs(ddelta) * z / p.hys_tau[i]))
+    return float(p.hys_rate_max * (math.copysign(p.hys_tau[i], ddelta) - z))
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,31 +312,48 @@ class _Backend:
         self.lib = lib
         self._py_registry: dict[int, PassiveParams] = {}
         self._callback: Any = None
+        self._act_callback: Any = None
         if lib is not None:
             lib.hdf_register.argtypes = [ctypes.c_void_p, ctypes.POINTER(PassiveParams)]
             lib.hdf_register.restype = ctypes.c_int
             lib.hdf_unregister.argtypes = [ctypes.c_void_p]
             lib.hdf_unregister.restype = None
             lib.hdf_eval.argtypes = [ctypes.POINTER(PassiveParams), ctypes.c_void_p,
-                                     ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+                                     ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                     ctypes.c_void_p]
             lib.hdf_eval.restype = None
             lib.hdf_simulator_torque.argtypes = [ctypes.POINTER(PassiveParams), ctypes.c_int,
                                                  ctypes.c_double]
             lib.hdf_simulator_torque.restype = ctypes.c_double
-            if lib.hdf_maxn() != MAXN:
-                raise SimulationError("passive.c and passive.py disagree on MAXN")
+            lib.hdf_hysteresis_rate.argtypes = [ctypes.POINTER(PassiveParams), ctypes.c_int,
+                                                ctypes.c_void_p, ctypes.c_void_p,
+                                                ctypes.c_void_p]
+            lib.hdf_hysteresis_rate.restype = ctypes.c_double
+            if lib.hdf_maxn() != MAXN or lib.hdf_maxh() != MAXH:
+                raise SimulationError("passive.c and passive.py disagree on MAXN or MAXH")
             self._callback = lib.hdf_passive
+            self._act_callback = lib.hdf_act_dyn
         else:
             self._callback = self._python_callback
+            self._act_callback = self._python_act_dyn
 
     def _python_callback(self, m: Any, d: Any) -> None:
         p = self._py_registry.get(m._address)
         if p is not None:
-            eval_python(p, d.qpos, d.qvel, d.qfrc_passive)
+            eval_python(p, d.qpos, d.qvel, d.act, d.qfrc_passive)
+
+    def _python_act_dyn(self, m: Any, d: Any, actuator: int) -> float:
+        p = self._py_registry.get(m._address)
+        if p is not None:
+            for i in range(p.n):
+                if p.hys_act[i] == actuator:
+                    return hysteresis_rate_python(p, i, d.qpos, d.qvel, d.act)
+        return 0.0
 
     def install(self) -> None:
-        """(Re)install the callback as mjcb_passive."""
+        """(Re)install the callbacks as mjcb_passive and mjcb_act_dyn."""
         mujoco.set_mjcb_passive(self._callback)
+        mujoco.set_mjcb_act_dyn(self._act_callback)
 
     def register(self, model: mujoco.MjModel, params: PassiveParams) -> None:
         if self.lib is not None:
@@ -266,18 +370,24 @@ class _Backend:
             self._py_registry.pop(address, None)
 
     def eval(self, params: PassiveParams, qpos: np.ndarray, qvel: np.ndarray,
-             nv: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Passive forces (nv,) and transmitted torques (n,) at a state, by this backend."""
+             act: np.ndarray, nv: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Passive forces (nv,) and the torque breakdown (n, 5) at a state, by this backend.
+
+        The breakdown's columns: transmitted torque, spring, hysteresis and damping torque
+        (N·m, link side) and the kinematic error (rad).
+        """
         qfrc = np.zeros(nv)
-        tau = np.zeros(n)
+        parts = np.zeros(PARTS * n)
         if self.lib is not None:
             qp = np.ascontiguousarray(qpos, dtype=np.float64)
             qv = np.ascontiguousarray(qvel, dtype=np.float64)
+            ac = np.ascontiguousarray(act, dtype=np.float64) if len(act) else None
             self.lib.hdf_eval(ctypes.byref(params), qp.ctypes.data, qv.ctypes.data,
-                              qfrc.ctypes.data, tau.ctypes.data)
+                              None if ac is None else ac.ctypes.data,
+                              qfrc.ctypes.data, parts.ctypes.data)
         else:
-            eval_python(params, qpos, qvel, qfrc, tau)
-        return qfrc, tau
+            eval_python(params, qpos, qvel, act, qfrc, parts)
+        return qfrc, parts.reshape(n, PARTS)
 
 
 _BACKEND: _Backend | None = None
@@ -328,20 +438,23 @@ def callback_suspended() -> Iterator[None]:
     not yet wrapped model and makes the compile fail, so models are compiled without one.
     """
     prev = mujoco.get_mjcb_passive()
+    prev_act = mujoco.get_mjcb_act_dyn()
     mujoco.set_mjcb_passive(None)
+    mujoco.set_mjcb_act_dyn(None)
     try:
         yield
     finally:
         mujoco.set_mjcb_passive(prev)
+        mujoco.set_mjcb_act_dyn(prev_act)
 
 
-def python_evaluator() -> Callable[[PassiveParams, np.ndarray, np.ndarray, int, int],
+def python_evaluator() -> Callable[[PassiveParams, np.ndarray, np.ndarray, np.ndarray, int, int],
                                    tuple[np.ndarray, np.ndarray]]:
     """The pure-Python evaluation, whatever the backend (for comparisons)."""
-    def ev(params: PassiveParams, qpos: np.ndarray, qvel: np.ndarray, nv: int,
-           n: int) -> tuple[np.ndarray, np.ndarray]:
+    def ev(params: PassiveParams, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray,
+           nv: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         qfrc = np.zeros(nv)
-        tau = np.zeros(n)
-        eval_python(params, qpos, qvel, qfrc, tau)
-        return qfrc, tau
+        parts = np.zeros(PARTS * n)
+        eval_python(params, qpos, qvel, act, qfrc, parts)
+        return qfrc, parts.reshape(n, PARTS)
     return ev

@@ -8,13 +8,15 @@ reports encoder samples and the ground truth in module coordinates.
 Encoders (``sample``)
     Angles: true angle plus seeded Gaussian noise (``*_noise_std``, rad) when the std is > 0,
     then rounded to the nearest of ``2**bits`` counts per revolution when ``bits`` > 0.
-    Velocities: the true velocity (no differentiation, no noise), rounded to the angle's
-    resolution per control period (``res / control_period``) when ``bits`` > 0.
+    Velocities: none (NaN) unless the module's ``encoders.publish_velocity`` asks for them (the
+    paper's idealized reproduction); then the true velocity, rounded to the angle's resolution
+    per control period (``res / control_period``) when ``bits`` > 0.
 Initial state
-    ``config.initial`` module angles and velocities; each rotor is placed so that its
-    deflection carries the module's static gravity torque ``G(q0)`` (so a motor command of
-    ``G/N`` holds the arm near rest), and turns at ``N q̇0``. The constraint's slider starts
-    on the end effector. :meth:`Physics.reset` returns there and re-seeds the noise.
+    ``config.initial`` module angles and velocities; each rotor is placed so that its spring
+    carries the module's static gravity torque ``G(q0)`` (so a motor command of ``G/N`` holds
+    the arm near rest), kinematic error included, and turns at ``N q̇0``; hysteresis states
+    start at 0. The constraint's slider starts on the end effector. :meth:`Physics.reset`
+    returns there and re-seeds the noise.
 """
 
 from __future__ import annotations
@@ -29,9 +31,9 @@ from numpy.typing import NDArray
 
 from hdforce.config import Config
 from hdforce.errors import SimulationError
-from hdforce.harmonic_drive import Compliance
 
-from .model import BuiltModel, build_model, compliances, make_params
+from .drive import Spring, kinematic_error
+from .model import BuiltModel, build_model, make_params, springs
 from .passive import PassiveParams, backend
 
 FloatArray = NDArray[np.float64]
@@ -50,8 +52,9 @@ class EncoderSample:
         Simulation time (s).
     motor_angle, motor_velocity : (n,) arrays
         Rotor angle (rad, before the gear) and velocity (rad/s), quantized/noisy as configured.
+        A velocity is NaN for a module whose encoders publish none (the default).
     link_angle, link_velocity : (n,) arrays
-        Module (link-side) angle (rad) and velocity (rad/s).
+        Module (link-side) angle (rad) and velocity (rad/s), as above.
     """
 
     stamp: float
@@ -70,9 +73,15 @@ class GroundTruth:
     stamp : float
         Simulation time (s).
     joint_torque : (n,) array
-        True transmitted torque, link side (N·m).
+        True transmitted torque, link side (N·m): spring + hysteresis + damping.
     deflection : (n,) array
-        ``theta_m / N - q`` (rad).
+        True deflection ``theta_m / N + kinematic_error - q`` (rad).
+    spring_torque, hysteresis_torque, damping_torque : (n,) arrays
+        The parts of ``joint_torque`` (N·m).
+    kinematic_error : (n,) array
+        The drive's kinematic error at the present wave-generator angle (rad, link side).
+    motor_angle, motor_velocity : (n,) arrays
+        True rotor angles (rad) and velocities (rad/s).
     link_angle, link_velocity : (n,) arrays
         True module angles (rad) and velocities (rad/s).
     constraint_torque : (n,) array
@@ -97,6 +106,12 @@ class GroundTruth:
     normal_force: FloatArray
     end_effector: FloatArray
     motor_torque: FloatArray
+    spring_torque: FloatArray
+    hysteresis_torque: FloatArray
+    damping_torque: FloatArray
+    kinematic_error: FloatArray
+    motor_angle: FloatArray
+    motor_velocity: FloatArray
 
 
 def _unregister(address: int) -> None:
@@ -146,8 +161,11 @@ class Physics:
         self.control_period = config.simulation.control_period
         self._substeps = config.simulation.substeps
         self._seed = config.simulation.seed if seed is None else seed
-        self._comp = compliances(config)
+        self._springs = springs(config)
         mods = config.plant.modules
+        self._mods = mods
+        #: Whether each module's encoders publish velocities (ideal reproduction only).
+        self.publishes_velocity = tuple(m.encoders.publish_velocity for m in mods)
         self._N = np.array([m.gear_ratio for m in mods])
         self._limit = np.array([m.motor_torque_limit for m in mods])
         self._enc = [m.encoders for m in mods]
@@ -175,9 +193,9 @@ class Physics:
         return self._N.copy()
 
     @property
-    def compliances(self) -> tuple[Compliance, ...]:
-        """Each module's true compliance law (the simulator's)."""
-        return self._comp
+    def springs(self) -> tuple[Spring, ...]:
+        """Each module's true spring law (the simulator's own model)."""
+        return self._springs
 
     @property
     def passive_backend(self) -> str:
@@ -215,10 +233,18 @@ class Physics:
         d.qpos[b.rotor_qadr] = self._N * q0
         mujoco.mj_forward(self.model, d)
         G = self._chain.module_torques_from_relative(d.qfrc_bias[b.link_dadr])
-        delta0 = np.array([c.deflection(float(g)) for c, g in zip(self._comp, G, strict=True)])
+        delta0 = np.array([c.deflection(float(g))
+                           for c, g in zip(self._springs, G, strict=True)])
         qpos = d.qpos.copy()
         qvel = np.zeros(self.model.nv)
-        qpos[b.rotor_qadr] = self._N * (q0 + delta0)
+        theta0 = self._N * (q0 + delta0)
+        # theta/N + ke(theta) = q0 + delta0: a contraction (N |ke'| << 1), a few iterations.
+        for i, mod in enumerate(self._mods):
+            if mod.transmission.kinematic_error:
+                for _ in range(50):
+                    theta0[i] = self._N[i] * (q0[i] + delta0[i]
+                                              - kinematic_error(mod, float(theta0[i])))
+        qpos[b.rotor_qadr] = theta0
         qvel[b.link_dadr] = rd0
         qvel[b.rotor_dadr] = self._N * qd0
         if b.constraint in ("line", "circle"):
@@ -331,6 +357,8 @@ class Physics:
                 a[i] = round(a[i] / res) * res
                 vres = res / self.control_period
                 v[i] = round(v[i] / vres) * vres
+            if not enc.publish_velocity:
+                v[i] = math.nan
         return a, v
 
     def sample(self) -> EncoderSample:
@@ -351,6 +379,7 @@ class Physics:
         s.time = d.time
         s.qpos[:] = d.qpos
         s.qvel[:] = d.qvel
+        s.act[:] = d.act
         s.ctrl[:] = d.ctrl
         s.qacc_warmstart[:] = d.qacc_warmstart
         mujoco.mj_forward(self.model, s)
@@ -360,9 +389,11 @@ class Physics:
         """The true transmitted torques and constraint force at the present time."""
         b = self.built
         s = self.forward_scratch()
-        _, tau = self._backend.eval(self.params, s.qpos, s.qvel, self.model.nv, self.n)
+        _, parts = self._backend.eval(self.params, s.qpos, s.qvel, s.act, self.model.nv,
+                                      self.n)
         q, qd = self.module_angles()
-        delta = s.qpos[b.rotor_qadr] / self._N - q
+        ke = parts[:, 4].copy()
+        delta = s.qpos[b.rotor_qadr] / self._N + ke - q
         if b.constraint == "none":
             tau_c = np.zeros(self.n)
             f = 0.0
@@ -373,8 +404,13 @@ class Physics:
             jj = float(J @ J)
             f = float(J @ tau_c) / jj if jj > 0.0 else 0.0
             normal = b.phi.force_vector(q, f)
-        return GroundTruth(stamp=self.time, joint_torque=tau, deflection=delta,
+        return GroundTruth(stamp=self.time, joint_torque=parts[:, 0].copy(), deflection=delta,
                            link_angle=q, link_velocity=qd, constraint_torque=tau_c,
                            constraint_force=f, normal_force=normal,
                            end_effector=self._chain.end_effector(q),
-                           motor_torque=self._applied.copy())
+                           motor_torque=self._applied.copy(),
+                           spring_torque=parts[:, 1].copy(),
+                           hysteresis_torque=parts[:, 2].copy(),
+                           damping_torque=parts[:, 3].copy(), kinematic_error=ke,
+                           motor_angle=s.qpos[b.rotor_qadr].copy(),
+                           motor_velocity=s.qvel[b.rotor_dadr].copy())

@@ -261,7 +261,7 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
                            f"ground truth to evaluate")
         streams = RunStreams(config.joint_names)
         wanted = [common.CLOCK_TOPIC, common.JOINT_TRUTH_TOPIC, common.CONSTRAINT_FORCE_TOPIC,
-                  common.DRIVE_TRUTH_TOPIC, common.STATUS_TOPIC,
+                  common.DRIVE_TRUTH_TOPIC, common.DRIVE_PARTS_TOPIC, common.STATUS_TOPIC,
                   *[f"/{j}/telemetry" for j in config.joint_names]]
         present = [t for t in wanted if t in bag.topics]
         bag.check_types(present)

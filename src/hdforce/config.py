@@ -29,7 +29,7 @@ import json
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -269,12 +269,139 @@ class EncoderParams:
         Counts per revolution are ``2**bits``; 0 means an ideal (unquantized) encoder.
     motor_noise_std, link_noise_std : float
         Standard deviation of additive Gaussian angle noise (rad); 0 means none.
+    publish_velocity : bool
+        Also publish the true velocity in the encoder messages (the paper's idealized
+        reproduction only). False (the default) is a real encoder: angles only, and each joint
+        module estimates its velocities itself.
     """
 
     motor_bits: int = 0
     link_bits: int = 0
     motor_noise_std: float = 0.0
     link_noise_std: float = 0.0
+    publish_velocity: bool = False
+
+
+@dataclass(frozen=True)
+class CatalogStiffness:
+    """Piecewise-linear torque-deflection curve as harmonic-drive catalogs give it.
+
+    The deflection (link side) is ``τ/K1`` up to ``T1``, then rises with slope ``1/K2`` up to
+    ``T2`` and with ``1/K3`` beyond (odd in τ).
+
+    Attributes
+    ----------
+    K1, K2, K3 : float
+        Stiffness of the three segments (N·m/rad), link side.
+    T1, T2 : float
+        Break torques (N·m), 0 < T1 < T2.
+    """
+
+    K1: float
+    K2: float
+    K3: float
+    T1: float
+    T2: float
+
+
+@dataclass(frozen=True)
+class KinematicHarmonic:
+    """One harmonic of the kinematic (transmission) error.
+
+    The output angle leads the ideal ``theta_m / N`` by
+    ``amplitude * sin(order * theta_m + phase)``, where ``theta_m`` is the wave-generator
+    (motor) angle.
+
+    Attributes
+    ----------
+    order : int
+        Multiple of the wave-generator revolution (1, 2, ...).
+    amplitude : float
+        (rad, link side); catalogs give about 1 arcmin (2.9e-4 rad) peak to peak in all.
+    phase : float
+        (rad).
+    """
+
+    order: int
+    amplitude: float
+    phase: float = 0.0
+
+
+@dataclass(frozen=True)
+class HysteresisParams:
+    """Dahl-type hysteresis (lost motion) of the flexspline, in parallel with the spring.
+
+    The hysteresis torque ``z`` obeys ``ż = stiffness · (δ̇ - |δ̇| z / torque)``; it tends to
+    ``±torque`` on a long stroke, so the torque-deflection loop is about
+    ``2 torque / K`` wide in deflection.
+
+    Attributes
+    ----------
+    torque : float
+        Saturation torque of the hysteresis element (N·m, link side); 0 disables it.
+    stiffness : float
+        Initial slope of a reversal branch (N·m/rad).
+    """
+
+    torque: float = 0.0
+    stiffness: float = 1.0e5
+
+
+@dataclass(frozen=True)
+class DriveFrictionParams:
+    """Friction inside the harmonic drive, on the wave generator (motor side).
+
+    Torque ``(coulomb + load · |τ| / N) · tanh(ω_m / (N s))`` opposes the rotor, where τ is the
+    transmitted torque and s the module's ``coulomb_velocity_scale``.
+
+    Attributes
+    ----------
+    coulomb : float
+        Load-independent part (N·m, motor side).
+    load : float
+        Load-dependent part (dimensionless fraction of the motor-side transmitted torque).
+    """
+
+    coulomb: float = 0.0
+    load: float = 0.0
+
+
+@dataclass(frozen=True)
+class TransmissionParams:
+    """What the simulated drive does beyond the data sheet: plant only, never told to a
+    controller (``nominal`` carries none of it).
+
+    Attributes
+    ----------
+    compliance : {"paper", "catalog"}
+        ``paper``: the module's ``harmonic_drive`` law (eqs. 9-13); ``catalog``: the
+        piecewise-linear ``catalog`` curve.
+    catalog : CatalogStiffness or None
+    kinematic_error : tuple of KinematicHarmonic
+        At most 4 harmonics; empty for none.
+    hysteresis : HysteresisParams
+    damping : float
+        Structural damping of the transmission (N·m·s/rad) on the deflection rate, link side.
+    friction : DriveFrictionParams
+    """
+
+    compliance: Literal["paper", "catalog"] = "paper"
+    catalog: CatalogStiffness | None = None
+    kinematic_error: tuple[KinematicHarmonic, ...] = ()
+    hysteresis: HysteresisParams = field(default_factory=HysteresisParams)
+    damping: float = 0.0
+    friction: DriveFrictionParams = field(default_factory=DriveFrictionParams)
+
+    @property
+    def ideal(self) -> bool:
+        """True when the drive is the paper's law and nothing else."""
+        return (self.compliance == "paper" and not self.kinematic_error
+                and self.hysteresis.torque == 0.0 and self.damping == 0.0
+                and self.friction.coulomb == 0.0 and self.friction.load == 0.0)
+
+
+#: Most kinematic-error harmonics per module (the simulator's table size).
+MAX_KINEMATIC_HARMONICS = 4
 
 
 @dataclass(frozen=True)
@@ -325,6 +452,9 @@ class ModuleParams:
         Largest motor torque magnitude (N·m, motor side); commands saturate at it.
     encoders : EncoderParams
     link : LinkParams
+    transmission : TransmissionParams
+        Plant only (the simulated drive's kinematic error, hysteresis, damping, internal
+        friction, compliance form); the ideal drive in ``nominal``.
     """
 
     name: str
@@ -337,6 +467,7 @@ class ModuleParams:
     motor_torque_limit: float
     encoders: EncoderParams
     link: LinkParams
+    transmission: TransmissionParams = field(default_factory=TransmissionParams)
 
 
 @dataclass(frozen=True)
@@ -628,6 +759,31 @@ class EstimatorParams:
 
 
 @dataclass(frozen=True)
+class VelocityObserverParams:
+    """Each module's velocity estimate from its own encoder angles (encoders give angles only).
+
+    A second-order tracking observer per encoder (:mod:`hdforce.velocity_observer`): natural
+    frequency ``2π · bandwidth`` and the given damping ratio. Measured on the realistic config a
+    (8 s, in-process lockstep): 50 Hz let the transmission mode (~35 Hz) go unstable within
+    0.03 s; 150 Hz and 300 Hz gave the same force error (1.18 / 1.19 N rms), so the default is
+    150 Hz, the less noisy one.
+
+    Attributes
+    ----------
+    link_bandwidth : float
+        Link-side encoder observer (Hz).
+    motor_bandwidth : float
+        Motor-side encoder observer (Hz).
+    damping : float
+        Damping ratio of both observers.
+    """
+
+    link_bandwidth: float = 150.0
+    motor_bandwidth: float = 150.0
+    damping: float = 0.7
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Settings of every joint module's local law (all modules share them).
 
@@ -648,6 +804,7 @@ class ControllerParams:
     transmission: TransmissionLoopParams
     estimator: EstimatorParams
     gains_file: str | None = None
+    velocity_observer: VelocityObserverParams = field(default_factory=VelocityObserverParams)
 
 
 # --------------------------------------------------------------------------------------------
@@ -690,6 +847,15 @@ class Config:
     @property
     def joint_names(self) -> tuple[str, ...]:
         return self.plant.names
+
+    def controller_view(self) -> Config:
+        """What a joint module may know: this configuration with the plant replaced by the
+        nominal parameters (which never carry the plant-only drive effects) and the ``plant``
+        section of ``raw`` removed. Two configurations that differ only in what the
+        controllers are not told give equal views."""
+        raw = {k: v for k, v in self.raw.items() if k not in ("plant", "nominal")}
+        raw["nominal"] = "<nominal parameters only>"
+        return replace(self, plant=self.nominal, raw=raw)
 
     def fingerprint(self, *sections: str) -> str:
         """SHA-256 (hex, 16 chars) of the named top-level sections (all when none)."""
@@ -821,8 +987,10 @@ def _parse_module(n: _Node) -> ModuleParams:
         motor_bits=en.integer("motor_bits", 0, ge=0, le=40),
         link_bits=en.integer("link_bits", 0, ge=0, le=40),
         motor_noise_std=en.number("motor_noise_std", 0.0, ge=0),
-        link_noise_std=en.number("link_noise_std", 0.0, ge=0))
+        link_noise_std=en.number("link_noise_std", 0.0, ge=0),
+        publish_velocity=en.boolean("publish_velocity", False))
     en.finish()
+    transmission = _parse_transmission(n.node("transmission", {}))
     ln = n.node("link")
     link = LinkParams(length=ln.number("length", gt=0), mass=ln.number("mass", gt=0),
                       com=ln.number("com"), inertia=ln.number("inertia", gt=0))
@@ -838,9 +1006,50 @@ def _parse_module(n: _Node) -> ModuleParams:
         motor_torque_limit=n.number("motor_torque_limit", gt=0),
         encoders=encoders,
         link=link,
+        transmission=transmission,
     )
     n.finish()
     return mod
+
+
+def _parse_transmission(n: _Node) -> TransmissionParams:
+    compliance = n.string("compliance", "paper", choices=("paper", "catalog"))
+    catalog = None
+    if n.has("catalog") or compliance == "catalog":
+        c = n.node("catalog")
+        catalog = CatalogStiffness(K1=c.number("K1", gt=0), K2=c.number("K2", gt=0),
+                                   K3=c.number("K3", gt=0), T1=c.number("T1", gt=0),
+                                   T2=c.number("T2", gt=0))
+        if not catalog.T2 > catalog.T1:
+            raise c.error("T2", f"must be > T1 = {catalog.T1:g}, got {catalog.T2:g}")
+        c.finish()
+    ke_raw = n.raw("kinematic_error", [])
+    if not isinstance(ke_raw, Sequence) or isinstance(ke_raw, str):
+        raise n.error("kinematic_error", f"must be a list of harmonics, got {_kind(ke_raw)}")
+    if len(ke_raw) > MAX_KINEMATIC_HARMONICS:
+        raise n.error("kinematic_error", f"at most {MAX_KINEMATIC_HARMONICS} harmonics, got "
+                                         f"{len(ke_raw)}")
+    harmonics = []
+    for i, h_raw in enumerate(ke_raw):
+        h = _Node(h_raw, f"{n.key}.kinematic_error[{i}]", n.file)
+        harmonics.append(KinematicHarmonic(order=h.integer("order", ge=1, le=64),
+                                           amplitude=h.number("amplitude", ge=0),
+                                           phase=h.number("phase", 0.0)))
+        h.finish()
+    hy = n.node("hysteresis", {})
+    hysteresis = HysteresisParams(torque=hy.number("torque", 0.0, ge=0),
+                                  stiffness=hy.number("stiffness", 1.0e5, gt=0))
+    hy.finish()
+    df = n.node("friction", {})
+    friction = DriveFrictionParams(coulomb=df.number("coulomb", 0.0, ge=0),
+                                   load=df.number("load", 0.0, ge=0, lt=1))
+    df.finish()
+    params = TransmissionParams(
+        compliance=compliance,  # type: ignore[arg-type]
+        catalog=catalog, kinematic_error=tuple(harmonics), hysteresis=hysteresis,
+        damping=n.number("damping", 0.0, ge=0), friction=friction)
+    n.finish()
+    return params
 
 
 def _parse_nominal(plant_node: _Node, nominal: Any, file: str) -> RobotParams:
@@ -860,8 +1069,15 @@ def _parse_nominal(plant_node: _Node, nominal: Any, file: str) -> RobotParams:
         if "name" in over.data or "mounting" in over.data:
             raise over.error("name" if "name" in over.data else "mounting",
                              "cannot be overridden in nominal")
+        if "transmission" in over.data:
+            raise over.error("transmission", "is plant only: the controllers are told the "
+                                             "paper's drive law (harmonic_drive) only")
         _deep_merge(merged, over.data)
         raw["modules"][i] = merged
+    # What a controller is told never includes the plant-only drive effects.
+    for m in raw["modules"]:
+        if isinstance(m, dict):
+            m.pop("transmission", None)
     # Re-validate with the nominal key path so that errors point at the override.
     try:
         return _parse_robot(_Node(raw, "nominal", file), file)
@@ -1052,9 +1268,16 @@ def _parse_controller(n: _Node) -> ControllerParams:
             "wave_generator_torque", "consistent", choices=("command", "consistent")),
         saturation_fraction=e.number("saturation_fraction", 0.98, gt=0, lt=1))
     e.finish()
+    vo = n.node("velocity_observer", {})
+    observer = VelocityObserverParams(
+        link_bandwidth=vo.number("link_bandwidth", VelocityObserverParams.link_bandwidth, gt=0),
+        motor_bandwidth=vo.number("motor_bandwidth", VelocityObserverParams.motor_bandwidth,
+                                  gt=0),
+        damping=vo.number("damping", VelocityObserverParams.damping, gt=0))
+    vo.finish()
     gains_file = n.optional_string("gains_file")
     n.finish()
     return ControllerParams(law=law, rate_hz=rate,  # type: ignore[arg-type]
                             synthesis=synthesis, rbf=rbf, force=force,
                             transmission=transmission, estimator=estimator,
-                            gains_file=gains_file)
+                            gains_file=gains_file, velocity_observer=observer)

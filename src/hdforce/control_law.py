@@ -44,6 +44,7 @@ from hdforce.gains import Gains
 from hdforce.kinematics import ConstraintFunction
 from hdforce.rbf import RbfCompensator
 from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
+from hdforce.velocity_observer import VelocityObserver
 
 FloatArray = NDArray[np.float64]
 
@@ -56,22 +57,24 @@ class ModuleSample:
     ----------
     stamp : float
         Simulation time of the sample (s).
-    motor_angle, motor_velocity : float
-        Motor-side encoder (rad, rad/s, before the gear).
-    link_angle, link_velocity : float
-        Link-side encoder (rad, rad/s).
+    motor_angle, link_angle : float
+        Motor-side (rad, before the gear) and link-side (rad) encoder angles.
+    motor_velocity, link_velocity : float
+        Velocities (rad/s) when the encoders publish them (the idealized reproduction only);
+        NaN (the default, a real encoder) makes the module use its own velocity observers.
     """
 
     stamp: float
     motor_angle: float
-    motor_velocity: float
     link_angle: float
-    link_velocity: float
+    motor_velocity: float = math.nan
+    link_velocity: float = math.nan
 
     def is_finite(self) -> bool:
-        return all(math.isfinite(v) for v in (self.stamp, self.motor_angle,
-                                               self.motor_velocity, self.link_angle,
-                                               self.link_velocity))
+        """True when the stamp and angles are finite and each velocity is finite or absent
+        (NaN); an infinite velocity is invalid."""
+        return all(math.isfinite(v) for v in (self.stamp, self.motor_angle, self.link_angle)) \
+            and not math.isinf(self.motor_velocity) and not math.isinf(self.link_velocity)
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,8 @@ class ModuleTelemetry:
     motor_torque : motor command after saturation (N·m, motor side)
     saturated : 1.0 when the motor command saturated, else 0.0
     estimate_flag : 1.0 when the torque estimate saturated or was invalid, else 0.0
+    qdot_hat : link-side velocity the law used (rad/s): the observer's, or the encoder's
+    motor_velocity_hat : motor-side velocity the law used (rad/s)
     """
 
     tau_hat: float
@@ -115,6 +120,8 @@ class ModuleTelemetry:
     motor_torque: float
     saturated: float
     estimate_flag: float
+    qdot_hat: float
+    motor_velocity_hat: float
 
     @staticmethod
     def field_names() -> tuple[str, ...]:
@@ -196,8 +203,8 @@ class JointModuleLaw:
     Parameters
     ----------
     config : Config
-        Uses ``config.nominal`` (never ``config.plant``), ``config.task``,
-        ``config.constraint`` and ``config.controller``.
+        Only its :meth:`~hdforce.config.Config.controller_view` is kept: ``config.nominal``
+        (never the plant), ``config.task``, ``config.constraint`` and ``config.controller``.
     joint : str
         The module's name.
     gains : Gains
@@ -209,6 +216,7 @@ class JointModuleLaw:
 
     def __init__(self, config: Config, joint: str, gains: Gains,
                  baseline: FreeSpaceBaseline | None) -> None:
+        config = config.controller_view()   # the law never sees the plant
         self.config = config
         self.joint = joint
         self.index = config.nominal.index(joint)
@@ -234,6 +242,9 @@ class JointModuleLaw:
         self.D_T = ctrl.transmission.damping
         # The g network learns a dimensionless multiplier of the nominal g_0 = 1/M_i0.
         self.rbf = RbfCompensator(ctrl.rbf, 1.0)
+        obs = ctrl.velocity_observer
+        self.link_observer = VelocityObserver(obs.link_bandwidth, obs.damping)
+        self.motor_observer = VelocityObserver(obs.motor_bandwidth, obs.damping)
         self.gains = gains
         A_c, B_c, C_c, D_c = gains.A_c, gains.B_c, gains.C_c, gains.D_c
         nx = B_c.shape[1]
@@ -282,6 +293,8 @@ class JointModuleLaw:
         self.rbf.reset()
         self.estimator.reset()
         self.reference.reset()
+        self.link_observer.reset()
+        self.motor_observer.reset()
 
     def _discretize(self, dt: float) -> None:
         """Zero-order-hold discretization of (A_c, B_c) for step ``dt`` (cached)."""
@@ -312,7 +325,13 @@ class JointModuleLaw:
             self._discretize(dt)
         t = sample.stamp
         q = sample.link_angle
-        qdot = sample.link_velocity
+        # Velocities: the module's own observers unless the encoders publish velocities.
+        qdot = self.link_observer.update(q, dt)
+        w_m = self.motor_observer.update(sample.motor_angle, dt)
+        if not math.isnan(sample.link_velocity):
+            qdot = sample.link_velocity
+        if not math.isnan(sample.motor_velocity):
+            w_m = sample.motor_velocity
         i = self.index
         # Torque estimate (eq. 14) with the command in force while the sample was taken.
         est = self.estimator.estimate(sample.motor_angle, q, self.last_motor_torque)
@@ -362,12 +381,12 @@ class JointModuleLaw:
             a = v
             u = (v - f_hat - h_hat + e_tau - omega_hat) / g_hat - tau_c_hat
         # Inner transmission-torque loop and rotor inertia feedforward (motor side).
-        delta_dot = sample.motor_velocity / self.gear_ratio - qdot
+        delta_dot = w_m / self.gear_ratio - qdot
         N = self.gear_ratio
         tau_m = (u + self.K_T * (u - tau_hat) - self.D_T * delta_dot) / N \
             + self.rotor_inertia * N * a \
-            + self.motor_viscous * sample.motor_velocity \
-            + self.motor_coulomb * math.tanh(sample.motor_velocity / self.motor_v_scale)
+            + self.motor_viscous * w_m \
+            + self.motor_coulomb * math.tanh(w_m / self.motor_v_scale)
         saturated = abs(tau_m) > self.torque_limit
         if saturated:
             tau_m = math.copysign(self.torque_limit, tau_m)
@@ -401,7 +420,7 @@ class JointModuleLaw:
             qdot_d=qdot_d, qddot_d=qddot_d, e=e, e_int=e_int, e_dot=e_dot, v=v, f_hat=f_hat,
             g_hat=g_hat, h_hat=h_hat, omega_hat=omega_hat, z_tau=self.z_tau, u=u,
             motor_torque=tau_m, saturated=1.0 if saturated else 0.0,
-            estimate_flag=1.0 if est.flagged else 0.0)
+            estimate_flag=1.0 if est.flagged else 0.0, qdot_hat=qdot, motor_velocity_hat=w_m)
         cmd = ModuleCommand(stamp=t, motor_torque=tau_m, telemetry=tele)
         self.last_command = cmd
         return cmd

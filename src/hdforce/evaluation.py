@@ -42,6 +42,12 @@ class RunRecord:
         Applied motor torques (N·m, motor side).
     telemetry : dict name -> (k, n_fields) array, optional
         Raw telemetry per joint (NaN rows where missing).
+    link_velocity : (k, n) array, optional
+        True module velocities (rad/s).
+    drive_parts : (k, n, 6) array, optional
+        The simulator's drive breakdown per joint (``hdforce.nodes.common.DRIVE_PARTS``):
+        spring, hysteresis and damping torque (N·m), kinematic error (rad), true motor and
+        link angle (rad).
     """
 
     names: tuple[str, ...]
@@ -53,6 +59,8 @@ class RunRecord:
     motor_torque: FloatArray
     telemetry: dict[str, FloatArray] = field(default_factory=dict)
     telemetry_fields: tuple[str, ...] = ()
+    link_velocity: FloatArray | None = None
+    drive_parts: FloatArray | None = None
 
 
 def _stats(x: FloatArray) -> dict[str, float]:
@@ -115,8 +123,80 @@ def compute_metrics(config: Config, record: RunRecord, window: tuple[float, floa
         s["rms_percent_of_peak"] = 100.0 * s["rms"] / peak if peak > 0 else math.nan
         te[j] = s
     metrics["torque_estimate_error_nm"] = te
+    causes = torque_error_causes(config, record)
+    if causes is not None:
+        metrics["torque_estimate_causes"] = {
+            j: {name: _percent(_stats(part[sel, i]), te[j]["peak_true_torque"])
+                for name, part in causes.items()}
+            for i, j in enumerate(record.names)}
+    metrics["velocity_estimate_error_rad_s"] = _velocity_errors(record, sel)
     metrics["loop"] = dict(loop)
     return metrics
+
+
+def _percent(stats: dict[str, float], peak: float) -> dict[str, float]:
+    out = dict(stats)
+    out["rms_percent_of_peak"] = 100.0 * stats["rms"] / peak if peak > 0 else math.nan
+    return out
+
+
+def _velocity_errors(record: RunRecord, sel: NDArray[np.bool_]) -> dict[str, Any]:
+    """Per joint: the link velocity the module used (telemetry ``qdot_hat``) minus the true
+    one (rad/s), where both were recorded."""
+    out: dict[str, Any] = {}
+    if record.link_velocity is None or "qdot_hat" not in record.telemetry_fields:
+        return out
+    col = record.telemetry_fields.index("qdot_hat")
+    for i, j in enumerate(record.names):
+        tele = record.telemetry.get(j)
+        if tele is None:
+            continue
+        out[j] = _stats((tele[:, col] - record.link_velocity[:, i])[sel])
+    return out
+
+
+#: The causes :func:`torque_error_causes` splits the torque-estimate error into.
+TORQUE_ERROR_CAUSES: tuple[str, ...] = ("encoders", "kinematic_error", "compliance_model",
+                                        "hysteresis", "damping")
+
+
+def torque_error_causes(config: Config, record: RunRecord) -> dict[str, FloatArray] | None:
+    """The torque-estimate error τ̂ - τ split into its causes, (k, n) each (N·m).
+
+    With f̂ the controllers' eq. 14 (``config.nominal``) as a function of the deflection seen by
+    the encoders ``θ_m/N - q``, the true deflection ``δ = θ_m/N + ke - q``, the plant's spring
+    torque τ_s, hysteresis torque z and damping torque τ_d (τ = τ_s + z + τ_d):
+
+    * ``encoders``: τ̂ - f̂(θ_m/N - q) at the true angles (quantization and noise);
+    * ``kinematic_error``: f̂(δ - ke) - f̂(δ);
+    * ``compliance_model``: f̂(δ) - τ_s (the told law vs the drive's spring);
+    * ``hysteresis``: -z; ``damping``: -τ_d.
+
+    They add up to τ̂ - τ exactly (in ``estimator.wave_generator_torque: command`` mode f̂ is
+    evaluated with a zero command, so ``encoders`` then also holds the command's share). None
+    when the record holds no drive breakdown.
+    """
+    parts = record.drive_parts
+    if parts is None:
+        return None
+    from hdforce.estimator import TorqueEstimator
+
+    k, n = record.tau_hat.shape
+    out = {name: np.full((k, n), math.nan) for name in TORQUE_ERROR_CAUSES}
+    for i, j in enumerate(record.names):
+        est = TorqueEstimator(config.nominal.module(j), config.controller.estimator)
+        for r in range(k):
+            spring, hys, damp, ke, theta, q = parts[r, i]
+            if not (math.isfinite(theta) and math.isfinite(q)):
+                continue
+            at_encoders = est.estimate(theta, q, 0.0).tau       # f̂(θ/N - q)
+            at_true = est.estimate(theta, q - ke, 0.0).tau      # f̂(θ/N - (q - ke)) = f̂(δ)
+            out["encoders"][r, i] = record.tau_hat[r, i] - at_encoders
+            out["kinematic_error"][r, i] = at_encoders - at_true
+            out["compliance_model"][r, i] = at_true - spring
+            out["hysteresis"][r, i] = -hys
+            out["damping"][r, i] = -damp
+    return out
 
 
 def _per_joint_figure(plt: Any, record: RunRecord, title: str, ylabel: str,

@@ -42,6 +42,14 @@ def summary_table(metrics: dict[str, Any]) -> str:
         lines.append(f"  {j:<8} torque est. err max {_fmt(s['max'])} N·m   rms "
                      f"{_fmt(s['rms'])} N·m ({_fmt(s['rms_percent_of_peak'], 1, 3)} % of peak "
                      f"{_fmt(s['peak_true_torque'], 1, 4)} N·m)")
+        causes = metrics.get("torque_estimate_causes", {}).get(j)
+        if causes:
+            lines.append(f"  {j:<8}   causes (rms, % of peak): " + ", ".join(
+                f"{name.replace('_', ' ')} {_fmt(c['rms_percent_of_peak'], 1, 3)}"
+                for name, c in causes.items()))
+    for j, s in metrics.get("velocity_estimate_error_rad_s", {}).items():
+        lines.append(f"  {j:<8} velocity est. err max {_fmt(s['max'])} rad/s   rms "
+                     f"{_fmt(s['rms'])} rad/s")
     lp = metrics["loop"]
     lines.append(f"  loop: {lp['cycles']} cycles, real-time factor "
                  f"{_fmt(lp['real_time_factor'], 1, 3)}, missed commands "

@@ -76,6 +76,13 @@ JOINT_TRUTH_TOPIC = "/sim/joint_truth"
 #: sensor_msgs/JointState: name = joints, position = true harmonic-drive deflection (rad, link
 #: side), effort = applied (saturated) motor torques (N·m, motor side).
 DRIVE_TRUTH_TOPIC = "/sim/drive_truth"
+#: sensor_msgs/JointState: name = ``<joint>/<part>`` for each joint and each of
+#: :data:`DRIVE_PARTS`, position = the values (the transmitted torque's causes).
+DRIVE_PARTS_TOPIC = "/sim/drive_parts"
+#: The parts on :data:`DRIVE_PARTS_TOPIC`, per joint, in this order: spring, hysteresis and
+#: damping torque (N·m, link side), kinematic error (rad), true motor and link angle (rad).
+DRIVE_PARTS: tuple[str, ...] = ("spring_torque", "hysteresis_torque", "damping_torque",
+                                "kinematic_error", "motor_angle", "link_angle")
 #: sensor_msgs/JointState: name = joints, effort = τ_c = J_Φᵀ f in module coordinates (N·m).
 CONSTRAINT_TORQUE_TOPIC = "/sim/constraint_torque"
 #: geometry_msgs/Vector3Stamped: x = the scalar constraint force f (N); y = z = 0.
@@ -89,8 +96,8 @@ END_EFFECTOR_TOPIC = "/sim/end_effector"
 STATUS_TOPIC = "/sim/status"
 
 GROUND_TRUTH_TOPICS: tuple[str, ...] = (
-    JOINT_TRUTH_TOPIC, DRIVE_TRUTH_TOPIC, CONSTRAINT_TORQUE_TOPIC, CONSTRAINT_FORCE_TOPIC,
-    CONTACT_FORCE_TOPIC, END_EFFECTOR_TOPIC, STATUS_TOPIC)
+    JOINT_TRUTH_TOPIC, DRIVE_TRUTH_TOPIC, DRIVE_PARTS_TOPIC, CONSTRAINT_TORQUE_TOPIC,
+    CONSTRAINT_FORCE_TOPIC, CONTACT_FORCE_TOPIC, END_EFFECTOR_TOPIC, STATUS_TOPIC)
 
 NS_PER_S = 1_000_000_000
 
@@ -191,13 +198,14 @@ def joint_state(ns: int, names: Sequence[str], position: Sequence[float] | None 
     return msg
 
 
-def encoder_message(ns: int, joint: str, angle: float, velocity: float) -> JointState:
-    """One encoder reading: name = [joint], position = [angle], velocity = [velocity], no effort."""
+def encoder_message(ns: int, joint: str, angle: float, velocity: float = math.nan) -> JointState:
+    """One encoder reading: name = [joint], position = [angle], velocity = [velocity] (empty
+    when NaN: a real encoder gives angles only), no effort."""
     msg = JointState()
     set_stamp(msg.header.stamp, ns)
     msg.name = [joint]
     msg.position = [angle]
-    msg.velocity = [velocity]
+    msg.velocity = [] if math.isnan(velocity) else [velocity]
     return msg
 
 

@@ -158,7 +158,8 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             raise ValueError("parameter 'joint' is empty")
         if not path:
             raise ValueError("parameter 'config' is empty")
-        config = load_config(path)
+        # A module knows its nominal data, the task and its own gains: never the plant.
+        config = load_config(path).controller_view()
         if joint not in config.joint_names:
             raise ValueError(f"{path}: unknown joint {joint!r}; known: "
                              f"{', '.join(config.joint_names)}")

@@ -50,6 +50,7 @@ _GROUND_TRUTH_TYPES: dict[str, str] = {
     common.CLOCK_TOPIC: CLOCK,
     common.JOINT_TRUTH_TOPIC: JOINT_STATE,
     common.DRIVE_TRUTH_TOPIC: JOINT_STATE,
+    common.DRIVE_PARTS_TOPIC: JOINT_STATE,
     common.CONSTRAINT_TORQUE_TOPIC: JOINT_STATE,
     common.CONSTRAINT_FORCE_TOPIC: "geometry_msgs/msg/Vector3Stamped",
     common.CONTACT_FORCE_TOPIC: "geometry_msgs/msg/WrenchStamped",

@@ -90,9 +90,10 @@ class RunStreams:
 
     def __init__(self, names: Sequence[str]) -> None:
         self.names = tuple(names)
-        self.truth: dict[int, tuple[list[float], list[float]]] = {}
+        self.truth: dict[int, tuple[list[float], list[float], list[float]]] = {}
         self.force: dict[int, float] = {}
         self.drive: dict[int, list[float]] = {}
+        self.drive_parts: dict[int, list[float]] = {}
         self.telemetry: dict[str, dict[int, list[float]]] = {j: {} for j in self.names}
         self.status: dict[str, str] = {}
         self.last_clock_ns = -1
@@ -111,13 +112,17 @@ class RunStreams:
             self.last_clock_wall_ns = timestamp_ns
         elif topic == common.JOINT_TRUTH_TOPIC:
             js = deserialize_message(data, JointState)
-            self.truth[common.stamp_ns(js)] = (list(js.position), list(js.effort))
+            self.truth[common.stamp_ns(js)] = (list(js.position), list(js.effort),
+                                               list(js.velocity))
         elif topic == common.CONSTRAINT_FORCE_TOPIC:
             v = deserialize_message(data, Vector3Stamped)
             self.force[common.time_to_ns(v.header.stamp)] = float(v.vector.x)
         elif topic == common.DRIVE_TRUTH_TOPIC:
             js = deserialize_message(data, JointState)
             self.drive[common.stamp_ns(js)] = list(js.effort)
+        elif topic == common.DRIVE_PARTS_TOPIC:
+            js = deserialize_message(data, JointState)
+            self.drive_parts[common.stamp_ns(js)] = list(js.position)
         elif topic == common.STATUS_TOPIC:
             arr = deserialize_message(data, DiagnosticArray)
             for st in arr.status:
@@ -147,13 +152,21 @@ class RunStreams:
         f = np.full(k, math.nan)
         tau_hat = np.full((k, n), math.nan)
         motor = np.full((k, n), math.nan)
+        qdot = np.full((k, n), math.nan)
+        n_parts = len(common.DRIVE_PARTS)
+        parts = np.full((k, n, n_parts), math.nan)
         tele = {j: np.full((k, len(fields)), math.nan) for j in self.names}
         for r, ns in enumerate(stamps):
-            pos, eff = self.truth[ns]
+            pos, eff, vel = self.truth[ns]
             if len(pos) == n:
                 q[r] = pos
             if len(eff) == n:
                 tau[r] = eff
+            if len(vel) == n:
+                qdot[r] = vel
+            dp = self.drive_parts.get(ns)
+            if dp is not None and len(dp) == n * n_parts:
+                parts[r] = np.reshape(dp, (n, n_parts))
             f[r] = self.force.get(ns, math.nan)
             d = self.drive.get(ns)
             if d is not None and len(d) == n:
@@ -165,7 +178,8 @@ class RunStreams:
                     tau_hat[r, c] = row[i_tau]
         return RunRecord(names=self.names, time=t, link_angle=q, joint_torque=tau,
                          constraint_force=f, tau_hat=tau_hat, motor_torque=motor,
-                         telemetry=tele, telemetry_fields=fields)
+                         telemetry=tele, telemetry_fields=fields, link_velocity=qdot,
+                         drive_parts=parts if self.drive_parts else None)
 
 
 class RunMonitor(Recorder):
