@@ -15,6 +15,7 @@ from hdforce.config import load_config, parse_config
 from hdforce.errors import ConfigError
 
 A = "config/config_a.yaml"
+IDEAL_A = "config/ideal/config_a.yaml"
 
 
 def test_paper_configurations_load() -> None:
@@ -24,8 +25,21 @@ def test_paper_configurations_load() -> None:
     assert a.plant.module("joint2").mounting == "base"
     assert b.plant.module("joint2").mounting == "serial"
     assert a.constraint.type == "line" and b.constraint.type == "joint_cosine"
-    assert a.nominal == a.plant  # no overrides: controllers are told the truth
     assert a.controller == b.controller  # one set of controller parameters for both
+    # realistic by default: the controllers are told the data sheet, not the plant
+    for cfg in (a, b):
+        assert cfg.nominal != cfg.plant
+        for mod, told in zip(cfg.plant.modules, cfg.nominal.modules, strict=True):
+            assert told.harmonic_drive.K_fo == 1.0e4 and mod.harmonic_drive.K_fo == 9.0e3
+            assert not mod.transmission.ideal and told.transmission.ideal
+            assert mod.encoders.link_bits == 20 and not mod.encoders.publish_velocity
+    # the ideal variants: controllers told the truth, exact encoders with velocities
+    for name in ("a", "b"):
+        ideal = load_config(f"config/ideal/config_{name}.yaml")
+        assert ideal.nominal == ideal.plant
+        assert all(m.transmission.ideal and m.encoders.publish_velocity
+                   for m in ideal.plant.modules)
+        assert ideal.constraint == load_config(f"config/config_{name}.yaml").constraint
 
 
 def _raw() -> dict[str, Any]:
@@ -74,7 +88,7 @@ def test_bad_values_name_the_file_and_key(path: list[Any], value: Any, key: str,
 
 
 def test_nominal_overrides_are_one_edit_and_gravity_too() -> None:
-    raw = _raw()
+    raw = copy.deepcopy(load_config(IDEAL_A).raw)
     raw["nominal"] = {"joint1": {"link": {"mass": 2.4}}, "gravity": [0.0, -9.0]}
     cfg = parse_config(raw, "cfg.yaml")
     assert cfg.nominal.module("joint1").link.mass == 2.4
@@ -92,7 +106,7 @@ def test_single_neuron_networks_are_valid() -> None:
 def test_yaml_floats_and_files(tmp_path: Path) -> None:
     p = tmp_path / "c.yaml"
     p.write_text(Path(A).read_text())
-    assert load_config(p).plant.modules[0].harmonic_drive.K_fo == 1.0e4  # "1.0e4" is a number
+    assert load_config(p).plant.modules[0].harmonic_drive.K_fo == 9.0e3  # "9.0e3" is a number
     p.write_text("name: [unclosed\n")
     with pytest.raises(ConfigError, match=r"c.yaml: invalid YAML at line"):
         load_config(p)

@@ -15,6 +15,8 @@ from hdforce.reference import TaskReference
 
 CONFIG_A = "config/config_a.yaml"
 CONFIG_B = "config/config_b.yaml"
+IDEAL_A = "config/ideal/config_a.yaml"
+IDEAL_B = "config/ideal/config_b.yaml"
 
 
 def _samples(n: int) -> list[ModuleSample]:
@@ -69,7 +71,7 @@ def test_wrong_gain_shapes_are_refused() -> None:
 
 
 def test_nominal_model_uses_the_nominal_parameters_only() -> None:
-    cfg = load_config(CONFIG_A)
+    cfg = load_config(IDEAL_A)
     heavy = cfg.with_overrides({"nominal": {"joint1": {"link": {"mass": 2.4}}}})
     ref = TaskReference(cfg).at(0.0)
     m_true, _ = LocalNominalModel(cfg, "joint1").terms(1.0, 0.0, ref)
@@ -92,7 +94,7 @@ def test_paper_literal_law_is_a_different_law() -> None:
     assert ta != tb
 
 
-@pytest.mark.parametrize("path", [CONFIG_A, CONFIG_B])
+@pytest.mark.parametrize("path", [IDEAL_A, IDEAL_B])
 def test_free_space_tracking_in_the_lockstep_loop(path: str) -> None:
     from hdforce_sim.closed_loop import simulate
 

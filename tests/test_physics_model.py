@@ -23,13 +23,18 @@ from hdforce.harmonic_drive import Compliance
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: The paper's idealized configurations: these tests check the physics of the model itself
+#: (the realistic drive effects are tested in tests/test_plant_drive.py).
+IDEAL = ROOT / "config" / "ideal"
+
+
 def _raw(name: str = "config_a.yaml") -> dict[str, Any]:
-    return copy.deepcopy(load_config(ROOT / "config" / name).raw)
+    return copy.deepcopy(load_config(IDEAL / name).raw)
 
 
 def _chain_config(n: int, constraint: dict[str, Any] | None = None,
                   mountings: list[str] | None = None) -> Config:
-    """An n-module chain built from config_a's modules (links of 0.4 m)."""
+    """An n-module chain built from the ideal config_a's modules (links of 0.4 m)."""
     raw = _raw()
     proto = raw["plant"]["modules"][0]
     mods = []
@@ -170,7 +175,7 @@ def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | 
 
 
 def test_motor_torques_saturate_and_reject_bad_values() -> None:
-    ph = Physics(load_config(ROOT / "config" / "config_a.yaml"))
+    ph = Physics(load_config(IDEAL / "config_a.yaml"))
     applied = ph.set_motor_torques(np.array([5.0, -0.5]))
     np.testing.assert_array_equal(applied, [1.5, -0.5])
     np.testing.assert_array_equal(ph.ground_truth().motor_torque, [1.5, -0.5])
@@ -244,7 +249,7 @@ def test_encoders_quantize_and_add_noise() -> None:
 
 
 def test_brake_holds_the_rotor() -> None:
-    ph = Physics(load_config(ROOT / "config" / "config_a.yaml"), constrained=False)
+    ph = Physics(load_config(IDEAL / "config_a.yaml"), constrained=False)
     ph.set_brake(0, True)
     ph.set_brake(1, True)
     b = ph.built
@@ -263,7 +268,7 @@ def test_brake_holds_the_rotor() -> None:
 
 
 def test_closed_instance_no_longer_gets_forces() -> None:
-    ph = Physics(load_config(ROOT / "config" / "config_a.yaml"), constrained=False)
+    ph = Physics(load_config(IDEAL / "config_a.yaml"), constrained=False)
     s1 = ph.forward_scratch()
     assert np.any(s1.qfrc_passive != 0.0)
     ph.close()
@@ -276,7 +281,7 @@ def test_python_fallback_runs_the_same_trajectory() -> None:
         "import json, numpy as np\n"
         "from hdforce.config import load_config\n"
         "from hdforce_sim.physics import Physics\n"
-        f"ph = Physics(load_config({str(ROOT / 'config' / 'config_a.yaml')!r}))\n"
+        f"ph = Physics(load_config({str(IDEAL / 'config_a.yaml')!r}))\n"
         "ph.set_motor_torques(np.array([0.14, 0.03]))\n"
         "for _ in range(50): ph.step()\n"
         "s = ph.sample()\n"
@@ -317,7 +322,7 @@ def test_joint_cosine_on_a_base_mounted_module_holds_its_absolute_angle() -> Non
 
 
 def test_instances_with_different_parameters_run_interleaved_independently() -> None:
-    cfg_a = load_config(ROOT / "config" / "config_a.yaml")
+    cfg_a = load_config(IDEAL / "config_a.yaml")
     raw = _raw()
     for m in raw["plant"]["modules"]:
         m["harmonic_drive"]["K_fo"] = 2.0e4

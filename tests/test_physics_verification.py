@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cfg(name: str) -> Config:
-    return load_config(ROOT / "config" / name)
+    return load_config(ROOT / "config" / "ideal" / name)   # the physics of the model itself
 
 
 def _no_friction(cfg: Config) -> Config:
