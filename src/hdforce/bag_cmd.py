@@ -202,6 +202,11 @@ class _ReplayCommand:
                 if res.identical:
                     print("commands are bit-identical to the recorded ones")
                     return 0
+                if res.samples_missing and res.first_gap_stamp_ns is not None:
+                    print(f"the bag lacks {res.samples_missing} encoder sample(s) (first gap "
+                          f"before t = {res.first_gap_stamp_ns / 1e9:.3f} s; the recorder "
+                          f"lost them): after a gap the module's state differs from the "
+                          f"recorded run's", file=sys.stderr)
                 print("commands differ from the recorded ones", file=sys.stderr)
                 return 1
             if not args.delay >= 0:

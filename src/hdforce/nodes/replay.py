@@ -18,6 +18,7 @@ bit-identical. The configuration, gains and free-space baseline come from the ba
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import struct
@@ -142,6 +143,12 @@ class RedriveResult:
     missing_redriven: int
     wall_s: float
     first_diff_stamp_ns: int | None = None
+    #: Samples missing from the bag's encoder stream (stamps skipped between the first and the
+    #: last one), and the stamp after the first gap. The module's state (integrators,
+    #: observers, RBF weights) then differs from the recorded run's after the gap, so its
+    #: commands cannot match there.
+    samples_missing: int = 0
+    first_gap_stamp_ns: int | None = None
 
     @property
     def identical(self) -> bool:
@@ -306,7 +313,18 @@ def redrive(bag: BagReader, joint: str, *, config: str | None = None,
             d = abs(mine - value)
             worst = max(worst, d if math.isfinite(d) else math.inf)
     sample_stamps = {s[0] for s in samples}
+    missing = 0
+    first_gap: int | None = None
+    stamps = sorted(sample_stamps)
+    steps = [b - a for a, b in itertools.pairwise(stamps)]
+    period = min(steps) if steps else 0
+    for a, b in itertools.pairwise(stamps):
+        if period > 0 and b - a > period:
+            missing += round((b - a) / period) - 1
+            if first_gap is None:
+                first_gap = b
     return RedriveResult(
+        samples_missing=missing, first_gap_stamp_ns=first_gap,
         joint=joint, samples=len(samples), compared=compared, max_abs_diff=worst,
         differing=differing,
         missing_recorded=sum(1 for ns in sample_stamps if ns not in recorded),
