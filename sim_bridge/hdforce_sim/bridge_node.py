@@ -91,6 +91,7 @@ constructor), ``physics_dt`` and ``control_period`` (s; 0 = from the configurati
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -286,6 +287,8 @@ class SimBridgeNode(Node):
         self.applied_ns = [-1] * n              # realtime: stamp of the command last applied
         self.braked = [False] * n
         self.safe_state: list[str] = []
+        #: One entry per module put into the safe state: joint, simulation time (s), why.
+        self.faults: list[dict[str, Any]] = []
         self.last_command_wall = [0.0] * n
         self.wait_start = 0.0
         self.last_publish = 0.0
@@ -416,6 +419,7 @@ class SimBridgeNode(Node):
                       + (f", safe state: {', '.join(self.safe_state)}" if self.safe_state else ""))
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
         st.values.append(KeyValue(key="safe_state", value=",".join(self.safe_state)))
+        st.values.append(KeyValue(key="faults", value=json.dumps(self.faults)))
         st.values.append(KeyValue(key="sim_time", value=repr(
             common.ns_to_seconds(self.stamp_ns))))
         arr.status = [st]
@@ -489,6 +493,8 @@ class SimBridgeNode(Node):
         self.braked[i] = True
         self.physics.set_brake(i, True)
         self.safe_state.append(self.names[i])
+        self.faults.append({"joint": self.names[i], "t": common.ns_to_seconds(self.stamp_ns),
+                            "why": why})
         self.counters["timeouts"] += 1
         self.get_logger().error(
             f"{self.names[i]}: {why}; safe state at t = "

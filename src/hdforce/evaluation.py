@@ -8,7 +8,7 @@ and each module's telemetry, aligned by stamp. :func:`compute_metrics` gives the
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,7 +75,8 @@ def reference_series(config: Config, time: FloatArray) -> tuple[FloatArray, Floa
 
 
 def compute_metrics(config: Config, record: RunRecord, window: tuple[float, float],
-                    loop: Mapping[str, Any]) -> dict[str, Any]:
+                    loop: Mapping[str, Any],
+                    faults: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """The ``metrics.json`` content of a run.
 
     Parameters
@@ -87,6 +88,9 @@ def compute_metrics(config: Config, record: RunRecord, window: tuple[float, floa
     loop : mapping
         ``mode``, ``processes``, ``cycles``, ``real_time_factor``, ``missed_commands`` and any
         other loop figures, copied as given.
+    faults : sequence of mappings, optional
+        The run's faults (``what``, ``node``, ``t`` in simulation s, ``response``), copied as
+        given into ``faults`` (an empty list when none).
     """
     t = record.time
     sel = (t >= window[0]) & (t <= window[1])
@@ -116,6 +120,7 @@ def compute_metrics(config: Config, record: RunRecord, window: tuple[float, floa
         te[j] = s
     metrics["torque_estimate_error_nm"] = te
     metrics["loop"] = dict(loop)
+    metrics["faults"] = [dict(f) for f in faults or []]
     return metrics
 
 

@@ -46,13 +46,17 @@ def summary_table(metrics: dict[str, Any]) -> str:
     lines.append(f"  loop: {lp['cycles']} cycles, real-time factor "
                  f"{_fmt(lp['real_time_factor'], 1, 3)}, missed commands "
                  f"{lp['missed_commands']}")
+    for fault in metrics.get("faults", []):
+        lines.append(f"  fault: {fault['node']} at t = {fault['t']:.3f} s: {fault['what']}; "
+                     f"{fault['response']}")
     return "\n".join(lines)
 
 
 def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lockstep",
                 in_process: bool = False, window: tuple[float, float] | None = None,
                 bag: bool = True, storage: str = "mcap", progress: bool = True,
-                log: Any = print) -> dict[str, Any]:
+                log: Any = print, stop_on_fault: bool = False,
+                kill_at: dict[str, float] | None = None) -> dict[str, Any]:
     """Run the task once and write metrics, figures and the bag into ``out``; the metrics."""
     from hdforce.evaluation import compute_metrics, plot_run
     from hdforce.gains import gains_for, save_gains
@@ -76,10 +80,11 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
     result = run_graph(RunOptions(config=config, duration=duration, mode=mode,
                                   in_process=in_process, gains_file=gains_path,
                                   baseline_file=baseline, bag_path=bag_path, storage=storage,
-                                  progress=progress, log_dir=out / "logs"))
+                                  progress=progress, log_dir=out / "logs",
+                                  stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {})))
     t1 = float(result.record.time[-1])
     win = window if window is not None else (min(5.0, t1), t1)
-    metrics = compute_metrics(config, result.record, win, result.loop)
+    metrics = compute_metrics(config, result.record, win, result.loop, result.faults)
     metrics["duration_s"] = duration
     metrics["baseline_file"] = str(baseline) if baseline else None
     metrics["bag"] = str(bag_path) if bag_path else None
@@ -91,6 +96,22 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
 def _check_duration(duration: float) -> None:
     if not (math.isfinite(duration) and duration > 0):
         raise HdforceError(f"--duration must be a finite number of seconds > 0, got {duration}")
+
+
+def _parse_kills(items: list[str], joints: tuple[str, ...]) -> dict[str, float]:
+    """``["joint2@25"]`` -> ``{"joint2": 25.0}``; a one-line HdforceError when malformed."""
+    out: dict[str, float] = {}
+    for item in items:
+        node, sep, t = item.partition("@")
+        try:
+            when = float(t)
+        except ValueError:
+            when = math.nan
+        if not sep or node not in joints or not (math.isfinite(when) and when >= 0):
+            raise HdforceError(f"--kill {item!r}: expected NODE@T with NODE one of "
+                               f"{', '.join(joints)} and T >= 0 simulation seconds")
+        out[node] = when
+    return out
 
 
 class _RunCommand:
@@ -108,6 +129,12 @@ class _RunCommand:
         p.add_argument("--no-bag", action="store_true", help="do not record a bag")
         p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
+        p.add_argument("--stop-on-fault", action="store_true",
+                       help="a joint module that dies ends the run (exit 2); by default the "
+                            "bridge brakes it, the run goes on and metrics.json lists the fault")
+        p.add_argument("--kill", action="append", default=[], metavar="NODE@T",
+                       help="fault injection: SIGKILL node NODE (joint name) at simulation "
+                            "time T s (repeatable)")
 
     def run(self, args: argparse.Namespace) -> int:
         _check_duration(args.duration)
@@ -117,12 +144,14 @@ class _RunCommand:
             raise HdforceError(f"--window must be two finite times T0 < T1, got "
                                f"{args.window[0]} {args.window[1]}")
         config = load_config(args.config)
+        kill_at = _parse_kills(args.kill, config.joint_names)
         out = Path(args.out)
         metrics = execute_run(config, args.duration, out, mode=args.mode,
                               in_process=args.in_process,
                               window=tuple(args.window) if args.window else None,
                               bag=not args.no_bag, storage=args.storage,
-                              progress=not args.quiet)
+                              progress=not args.quiet, stop_on_fault=args.stop_on_fault,
+                              kill_at=kill_at)
         print(summary_table(metrics))
         print(f"metrics: {out / 'metrics.json'}")
         print(f"figures: {', '.join(metrics['figures'])}")

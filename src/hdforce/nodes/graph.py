@@ -70,6 +70,13 @@ class RunOptions:
         time: on 2 cores the recorder's load otherwise starves the 1 kHz loop). In real time
         the monitor also records only the evaluation streams (``/clock``, ``/sim/*``,
         telemetry), not the encoders and commands.
+    stop_on_fault : bool
+        A joint module's process that dies ends the run with a :class:`RunError` (the
+        behaviour before faults were events). By default the death is recorded as a fault,
+        the bridge brakes the module after its command timeout and the run goes on.
+    kill_at : dict of str to float
+        Fault injection (experiments, tests): node name (a joint or ``sim_bridge``) ->
+        simulation time (s) at which this runner sends it SIGKILL. Across processes only.
     """
 
     config: Config
@@ -86,6 +93,8 @@ class RunOptions:
     log_dir: Path | None = None
     probe: Callable[[Any], None] | None = None
     decimation: int | None = None
+    stop_on_fault: bool = False
+    kill_at: dict[str, float] = field(default_factory=dict)
 
     @property
     def recording_decimation(self) -> int:
@@ -103,6 +112,66 @@ class RunResult:
     loop: dict[str, Any]
     status: dict[str, str] = field(default_factory=dict)
     bag_path: Path | None = None
+    #: What went wrong during the run and what was done about it (:class:`FaultLog` entries).
+    faults: list[dict[str, Any]] = field(default_factory=list)
+
+
+class FaultLog:
+    """The faults of one run: process deaths seen by the runner and the bridge's brakes.
+
+    An entry is a dict: ``what`` (one line), ``node``, ``t`` (simulation s when it was seen),
+    ``response`` (what the graph did about it).
+    """
+
+    def __init__(self) -> None:
+        self.exits: list[dict[str, Any]] = []
+
+    def process_exit(self, node: str, status: int | None, t: float, injected: bool) -> None:
+        """A child process ``node`` exited with ``status`` at simulation time ``t`` (s)."""
+        what = f"process exited with status {status}"
+        if injected:
+            what += " (SIGKILL injected by the runner)"
+        self.exits.append({"what": what, "node": node, "t": t, "response": ""})
+
+    def merge(self, brakes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Every fault, with the bridge's brakes (``joint``, ``t``, ``why``) as responses.
+
+        A brake of a module whose process died answers that death; any other brake (a module
+        that stopped answering, a cut link) is a fault of its own.
+        """
+        out: list[dict[str, Any]] = []
+        used: set[int] = set()
+        for e in self.exits:
+            entry = dict(e)
+            for k, b in enumerate(brakes):
+                if k not in used and b.get("joint") == e["node"]:
+                    used.add(k)
+                    entry["response"] = (f"brake engaged by the bridge at t = "
+                                         f"{float(b.get('t', math.nan)):.3f} s ({b.get('why')})")
+                    break
+            else:
+                entry["response"] = ("not braked: the run ended before the bridge's command "
+                                     "timeout" if e["node"] != "sim_bridge" else "run stopped")
+            out.append(entry)
+        for k, b in enumerate(brakes):
+            if k not in used:
+                out.append({"what": str(b.get("why")), "node": str(b.get("joint")),
+                            "t": float(b.get("t", math.nan)),
+                            "response": "brake engaged by the bridge: rotor held, motor "
+                                        "torque 0 for the rest of the run"})
+        out.sort(key=lambda e: (e["t"] if math.isfinite(e["t"]) else math.inf))
+        return out
+
+
+def parse_brakes(status: dict[str, str]) -> list[dict[str, Any]]:
+    """The bridge's brakes from its ``/sim/status`` values (key ``faults``, JSON)."""
+    import json
+
+    try:
+        value = json.loads(status.get("faults", "[]"))
+    except ValueError:
+        return []
+    return [b for b in value if isinstance(b, dict)] if isinstance(value, list) else []
 
 
 def child_env() -> dict[str, str]:
@@ -200,6 +269,8 @@ def run_graph(opts: RunOptions) -> RunResult:
     modules: list[Any] = []
     executor = SingleThreadedExecutor(context=ctx)
     wall0 = time.monotonic()
+    fault_log = FaultLog()
+    injected: set[str] = set()
     try:
         monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx,
                              custom_data=run_custom_data(opts) if opts.bag_path else None,
@@ -271,11 +342,34 @@ def run_graph(opts: RunOptions) -> RunResult:
             finished = lambda: bridge_proc.poll() is not None  # noqa: E731
             processes = len(children)
         progress = _Progress(opts.duration, opts.progress)
+        if opts.kill_at and opts.in_process:
+            raise RunError("fault injection (kill_at) needs one process per node")
+        unknown = set(opts.kill_at) - {c[0] for c in children}
+        if unknown:
+            raise RunError(f"kill_at: unknown node(s) {', '.join(sorted(unknown))}")
+        pending_kills = dict(opts.kill_at)
+        dead: set[str] = set()
         while not finished():
             if interrupted["flag"]:
                 raise RunError("interrupted")
-            _check_children([c for c in children if c[0] != "sim_bridge"],
-                            "before the end of the run", opts.log_dir)
+            sim_t = max(0, monitor.last_clock_ns) / NS_PER_S
+            for name, proc in children:
+                if name in pending_kills and sim_t >= pending_kills[name]:
+                    del pending_kills[name]
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+                        injected.add(name)
+            modules_alive = [c for c in children if c[0] != "sim_bridge" and c[0] not in dead]
+            if opts.stop_on_fault:
+                _check_children(modules_alive, "before the end of the run", opts.log_dir)
+            for name, proc in modules_alive:
+                if proc.poll() is not None:
+                    dead.add(name)
+                    fault_log.process_exit(name, proc.returncode, sim_t, name in injected)
+                    print(f"hdforce: fault: {name} exited with status {proc.returncode} at "
+                          f"t = {sim_t:.3f} s; the bridge brakes it and the run goes on",
+                          file=sys.stderr)
             executor.spin_once(timeout_sec=0.05)
             if opts.probe is not None:
                 opts.probe(monitor)
@@ -288,6 +382,9 @@ def run_graph(opts: RunOptions) -> RunResult:
         if bridge is not None and bridge.failure:
             raise RunError(f"sim_bridge: {bridge.failure}")
         if not opts.in_process and children[-1][1].returncode != 0:
+            if "sim_bridge" in injected:
+                raise RunError("sim_bridge was killed (injected fault): the run cannot go on "
+                               "without its simulator")
             _check_children(children[-1:], "", opts.log_dir)
         record = monitor.record()
         if record.time.size == 0:
@@ -308,9 +405,12 @@ def run_graph(opts: RunOptions) -> RunResult:
             "wall_time_s": time.monotonic() - wall0,
             "bridge_counters": status,
         }
+        brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)
+        faults = fault_log.merge(brakes)
+        loop["faults"] = len(faults)
         monitor.set_loop(loop)
         return RunResult(record=record, loop=loop, status=status,
-                         bag_path=opts.bag_path)
+                         bag_path=opts.bag_path, faults=faults)
     finally:
         for _, proc in children:
             if proc.poll() is None:
