@@ -5,6 +5,7 @@ Usage::
     hdforce-sim-bridge --config config/config_a.yaml [--mode lockstep|realtime]
                        [--duration SIM_S] [--command-timeout WALL_S]
                        [--startup-timeout WALL_S] [--no-ground-truth] [--free-space]
+                       [--link-key-file KEY]
                        [--ros-args -p name:=value ...]
 
 Exit status: 0 when ``duration`` is reached or on SIGINT/SIGTERM (node destroyed, context shut
@@ -49,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="start only when a recorder subscribes to every topic")
     p.add_argument("--free-space", action="store_true",
                    help="simulate without the constraint (free-space baseline runs)")
+    p.add_argument("--link-key-file",
+                   help="the run's link key: accept only commands tagged with it and tag the "
+                        "encoder samples (docs/threat_model.md)")
     return p
 
 
@@ -92,6 +96,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             params["wait_for_recorder"] = True
         if args.no_ground_truth:
             params["publish_ground_truth"] = False
+        if args.link_key_file:
+            params["link_key_file"] = args.link_key_file
         node = SimBridgeNode(config, constrained=not args.free_space, **params)
         executor = SingleThreadedExecutor()
         executor.add_node(node)

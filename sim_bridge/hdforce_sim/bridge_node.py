@@ -110,6 +110,7 @@ from sensor_msgs.msg import JointState
 from hdforce.config import Config, load_config
 from hdforce.errors import ConfigError, SimulationError
 from hdforce.nodes import common
+from hdforce.nodes.publisher_pinning import BOUND_QOS, LinkAuth, drain, read_key_file
 from hdforce_sim.physics import Physics
 
 MODES = ("lockstep", "realtime")
@@ -122,7 +123,8 @@ MAX_CATCH_UP = 10
 #: Lockstep with every module braked: most steps per watchdog tick (keeps signals responsive).
 MAX_FREE_STEPS = 200
 
-REJECT_REASONS = ("wrong_joint", "bad_length", "non_finite", "stale", "future")
+REJECT_REASONS = ("wrong_joint", "bad_length", "non_finite", "stale", "future",
+                  "unauthenticated")
 
 
 def _param_error(name: str, problem: str) -> ConfigError:
@@ -175,7 +177,8 @@ class SimBridgeNode(Node):
                  context: Context | None = None, node_name: str = "sim_bridge",
                  constrained: bool = True, seed: int | None = None,
                  parameter_overrides: Sequence[Parameter] | None = None,
-                 parameter_services: bool = False, **params: Any) -> None:
+                 parameter_services: bool = False, link_key: bytes | None = None,
+                 **params: Any) -> None:
         overrides = list(parameter_overrides or [])
         if mode is not None:
             params["mode"] = mode
@@ -183,7 +186,7 @@ class SimBridgeNode(Node):
         super().__init__(node_name, context=context, parameter_overrides=overrides,
                          start_parameter_services=parameter_services)
         try:
-            self._setup(config, constrained, seed)
+            self._setup(config, constrained, seed, link_key)
         except Exception:
             self.destroy_node()
             raise
@@ -216,7 +219,8 @@ class SimBridgeNode(Node):
             raise _param_error(name, f"must be a string, got {value!r}")
         return value
 
-    def _setup(self, config: Config | None, constrained: bool, seed: int | None) -> None:
+    def _setup(self, config: Config | None, constrained: bool, seed: int | None,
+               link_key: bytes | None = None) -> None:
         D, S, B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_STRING,
                    ParameterType.PARAMETER_BOOL)
         path = self._declare("config", config.path if config is not None else "",
@@ -254,6 +258,12 @@ class SimBridgeNode(Node):
             "older than this (simulation s) goes to the safe state; 0 = never",
             ParameterType.PARAMETER_DOUBLE, 0.0)
         self.max_command_age_ns: int = common.seconds_to_ns(max_age)
+        key_file = self._declare(
+            "link_key_file", "", "the run's link key (hex, owner-only file): commands must "
+            "carry their module's tag and encoder samples are tagged; empty: none", S)
+        if link_key is None and key_file:
+            link_key = read_key_file(key_file)
+        self.auth: LinkAuth | None = LinkAuth(link_key) if link_key is not None else None
         self.wait_for_recorder: bool = self._declare(
             "wait_for_recorder", False, "before the first sample, wait (up to startup_timeout) "
             "until a recorder subscribes to every published topic", B)
@@ -315,16 +325,20 @@ class SimBridgeNode(Node):
         self.pub_contact = self._pub(WrenchStamped, common.CONTACT_FORCE_TOPIC, tq)
         self.pub_ee = self._pub(PointStamped, common.END_EFFECTOR_TOPIC, tq)
         self.pub_status = self._pub(DiagnosticArray, common.STATUS_TOPIC, tq)
+        # BOUND_QOS: a foreign flood on a command topic must not evict the module's command.
         self.subs = [
             self.create_subscription(JointState, common.effort_command_topic(j),
-                                     self._command_callback(i), qos,
+                                     self._command_callback(i), BOUND_QOS,
                                      event_callbacks=common.QUIET_SUBSCRIPTION)
             for i, j in enumerate(self.names)]
+        self._cmd_topics = [common.effort_command_topic(j) for j in self.names]
 
         # Preallocated messages (the stamp and values are rewritten each sample)
         self._clock_msg = Clock()
         self._msg_motor = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
         self._msg_link = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
+        self._enc_topics = [(common.motor_encoder_topic(j), common.link_encoder_topic(j))
+                            for j in self.names]
         if self.mode == "lockstep":
             self.timer = self.create_timer(0.01, self._lockstep_tick)
         else:
@@ -366,6 +380,9 @@ class SimBridgeNode(Node):
                 common.set_stamp(m.header.stamp, ns)
                 m.position = [la[i]]
                 m.velocity = [lv[i]]
+                if self.auth is not None:
+                    self.auth.sign(self._msg_motor[i], self._enc_topics[i][0])
+                    self.auth.sign(m, self._enc_topics[i][1])
             common.set_stamp(self._clock_msg.clock, ns)
         for i in range(self.n):
             self.pub_motor[i].publish(self._msg_motor[i])
@@ -446,13 +463,20 @@ class SimBridgeNode(Node):
         self._log_reject(self.names[i], reason, detail)
 
     def _command_callback(self, i: int) -> Callable[[JointState], None]:
+        def one(msg: JointState) -> None:
+            self._on_command(i, msg)
+
         def callback(msg: JointState) -> None:
             self._on_command(i, msg)
+            drain(self.subs[i], one)     # the rest of the queue: a flood must not outrun us
         return callback
 
     def _validate(self, i: int, msg: JointState) -> float | None:
         """The saturated motor torque of a well-formed command, or None (rejected, counted)."""
         joint = self.names[i]
+        if self.auth is not None and not self.auth.verify(msg, self._cmd_topics[i]):
+            self._reject(i, "unauthenticated", "no valid tag of the module's link key")
+            return None
         if len(msg.name) != 1 or msg.name[0] != joint:
             self._reject(i, "wrong_joint", f"name {list(msg.name)!r}, expected [{joint!r}]")
             return None

@@ -77,6 +77,11 @@ class RunOptions:
     kill_at : dict of str to float
         Fault injection (experiments, tests): node name (a joint or ``sim_bridge``) ->
         simulation time (s) at which this runner sends it SIGKILL. Across processes only.
+    link_auth : bool
+        Bind the modules and the bridge to each other with a fresh per-run link key
+        (:mod:`hdforce.nodes.publisher_pinning`); False runs them unauthenticated (the
+        behaviour before; experiments). Set by the runner: ``link_key_file`` (the file, removed
+        at the end of the run).
     """
 
     config: Config
@@ -95,6 +100,8 @@ class RunOptions:
     decimation: int | None = None
     stop_on_fault: bool = False
     kill_at: dict[str, float] = field(default_factory=dict)
+    link_auth: bool = True
+    link_key_file: Path | None = None
 
     @property
     def recording_decimation(self) -> int:
@@ -217,6 +224,8 @@ class _Progress:
 
 def _module_args(opts: RunOptions, joint: str) -> list[str]:
     args = ["--config", opts.config.path, "--joint", joint]
+    if opts.link_key_file is not None:
+        args += ["--link-key-file", str(opts.link_key_file)]
     if opts.gains_file is not None:
         args += ["--gains", str(opts.gains_file)]
     if opts.baseline_file is not None and not opts.free_space:
@@ -231,6 +240,8 @@ def _bridge_args(opts: RunOptions) -> list[str]:
     args = ["--config", opts.config.path, "--mode", opts.mode, "--duration",
             repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout)),
             "--wait-for-recorder", "--truth-decimation", str(opts.recording_decimation)]
+    if opts.link_key_file is not None:
+        args += ["--link-key-file", str(opts.link_key_file)]
     if opts.free_space:
         args.append("--free-space")
     return args
@@ -271,6 +282,16 @@ def run_graph(opts: RunOptions) -> RunResult:
     wall0 = time.monotonic()
     fault_log = FaultLog()
     injected: set[str] = set()
+    key_dir: str | None = None
+    if opts.link_auth and opts.link_key_file is None:
+        import dataclasses
+        import tempfile
+
+        from hdforce.nodes.publisher_pinning import new_key, write_key_file
+
+        key_dir = tempfile.mkdtemp(prefix="hdforce-key-")   # 0700
+        opts = dataclasses.replace(opts, link_key_file=write_key_file(
+            new_key(), Path(key_dir) / "link.key"))
     try:
         monitor = RunMonitor(names, opts.bag_path, opts.storage, context=ctx,
                              custom_data=run_custom_data(opts) if opts.bag_path else None,
@@ -288,7 +309,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                     j, config.path, str(opts.gains_file or ""),
                     str(opts.baseline_file or "") if not opts.free_space else "",
                     opts.free_space, context=ctx, parameter_overrides=[
-                        Parameter("telemetry_decimation", value=opts.recording_decimation)])
+                        Parameter("telemetry_decimation", value=opts.recording_decimation),
+                        Parameter("link_key_file", value=str(opts.link_key_file or ""))])
                 modules.append(node)            # destroyed in the finally block either way
                 if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                     raise RunError(f"joint module {j} failed to configure: {node.last_error}")
@@ -299,7 +321,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                                    constrained=not opts.free_space, duration=opts.duration,
                                    startup_timeout=opts.startup_timeout,
                                    wait_for_recorder=True,
-                                   truth_decimation=opts.recording_decimation)
+                                   truth_decimation=opts.recording_decimation,
+                                   link_key_file=str(opts.link_key_file or ""))
             executor.add_node(bridge)
             finished: Callable[[], bool] = lambda: bool(bridge.finished)  # noqa: E731
             processes = 1
@@ -434,6 +457,10 @@ def run_graph(opts: RunOptions) -> RunResult:
             rclpy.shutdown(context=ctx)
         for s, h in old_handlers.items():
             signal.signal(s, h)
+        if key_dir is not None:
+            import shutil
+
+            shutil.rmtree(key_dir, ignore_errors=True)
 
 
 def _check_children(children: list[tuple[str, subprocess.Popen[bytes]]], when: str,

@@ -28,6 +28,7 @@ the sample.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,7 +48,6 @@ from hdforce.nodes.common import (
     NS_PER_S,
     QUIET_PUBLISHER,
     QUIET_SUBSCRIPTION,
-    SENSOR_QOS,
     TRUTH_QOS,
     effort_command_topic,
     effort_message,
@@ -56,6 +56,7 @@ from hdforce.nodes.common import (
     set_stamp,
     stamp_ns,
 )
+from hdforce.nodes.publisher_pinning import BOUND_QOS, LinkAuth, drain, read_key_file
 
 
 def telemetry_topic(joint: str) -> str:
@@ -73,9 +74,11 @@ class RejectCounters:
     wrong_joint: int = 0
     repeated: int = 0
     law_errors: int = 0
+    unauthenticated: int = 0
 
     def total(self) -> int:
-        return self.non_finite + self.backwards + self.missing_partner + self.wrong_joint
+        return (self.non_finite + self.backwards + self.missing_partner + self.wrong_joint
+                + self.unauthenticated)
 
 
 class JointModuleNode(LifecycleNode):  # type: ignore[misc]
@@ -116,6 +119,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             description="Publish telemetry for the samples whose index is a multiple of N "
                         "(0: never)",
             integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
+        self.declare_parameter("link_key_file", "", ParameterDescriptor(
+            description="The run's link key (hex, owner-only file): encoder samples must carry "
+                        "the bridge's tag and commands are tagged; empty: no authentication"))
         self.config: Config | None = None
         self.law: JointModuleLaw | None = None
         self.joint = joint
@@ -135,6 +141,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._cmd_pub: Any = None
         self._tele_pub: Any = None
         self.last_error = ""
+        self._auth: LinkAuth | None = None
+        self._auth_log = -math.inf
+        self._topics = ("", "", "")
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -175,15 +184,20 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             baseline.check(config.joint_names)
         self.config = config
         self.joint = joint
+        key_path = str(self.get_parameter("link_key_file").value)
+        self._auth = LinkAuth(read_key_file(key_path)) if key_path else None
         self.law = JointModuleLaw(config, joint, gains, baseline)
         self._period = config.simulation.control_period
         self._period_ns = max(1, round(self._period * NS_PER_S))
         self._tele_every = int(self.get_parameter("telemetry_decimation").value)
+        self._topics = (motor_encoder_topic(joint), link_encoder_topic(joint),
+                        effort_command_topic(joint))
+        # BOUND_QOS, not SENSOR_QOS (depth 1): a foreign flood must not evict the real sample.
         self._subs = [
             self.create_subscription(JointState, motor_encoder_topic(joint), self._on_motor,
-                                     SENSOR_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+                                     BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
             self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
-                                     SENSOR_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+                                     BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
         ]
         # No default QoS event handlers: they sit in every wait set and cost a third of the
         # executor's time at 1 kHz (measured by the bridge's author).
@@ -235,7 +249,8 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         c = self.counters
         return (f"{self.joint}: answered {self.answered} samples; rejected non-finite "
                 f"{c.non_finite}, backwards {c.backwards}, missing partner "
-                f"{c.missing_partner}, wrong joint {c.wrong_joint}; repeated {c.repeated}")
+                f"{c.missing_partner}, wrong joint {c.wrong_joint}, unauthenticated "
+                f"{c.unauthenticated}; repeated {c.repeated}")
 
     # ------------------------------------------------------------------------- samples
 
@@ -252,14 +267,34 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
 
     def _on_motor(self, msg: JointState) -> None:
         self._on_half(msg, motor=True)
+        if self._subs:  # the rest of the queue in one go (a flood must not outrun the take)
+            drain(self._subs[0], self._on_motor_drained)
 
     def _on_link(self, msg: JointState) -> None:
+        self._on_half(msg, motor=False)
+        if self._subs:
+            drain(self._subs[1], self._on_link_drained)
+
+    def _on_motor_drained(self, msg: JointState) -> None:
+        self._on_half(msg, motor=True)
+
+    def _on_link_drained(self, msg: JointState) -> None:
         self._on_half(msg, motor=False)
 
     def _on_half(self, msg: JointState, motor: bool) -> None:
         """Store one encoder half; a newer half while the other side still waits on an older
         stamp means that older sample lost its partner."""
         if not self._active:
+            return
+        if self._auth is not None and not self._auth.verify(
+                msg, self._topics[0] if motor else self._topics[1]):
+            self.counters.unauthenticated += 1
+            now = time.monotonic()
+            if now - self._auth_log >= 1.0:  # cheaper than rclpy's throttle under a flood
+                self._auth_log = now
+                self.get_logger().warning(
+                    f"{self.joint}: rejected an encoder message without the bridge's tag "
+                    f"[{self.counters.unauthenticated} so far]")
             return
         half = self._read(msg)
         if half is None:
@@ -324,6 +359,8 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
 
     def _publish_command(self, ns: int, torque: float) -> None:
         msg = effort_message(ns, self.joint, torque)
+        if self._auth is not None:
+            self._auth.sign(msg, self._topics[2])
         self._last_cmd_msg = msg
         self._cmd_pub.publish(msg)
 

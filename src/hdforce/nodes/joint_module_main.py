@@ -1,7 +1,8 @@
 """``hdforce-joint-module``: run one joint module's lifecycle node in its own process.
 
     hdforce-joint-module --config CONFIG --joint joint1 [--gains G.yaml] [--baseline B.npz]
-                         [--free-space] [--no-autostart] [--ros-args ...]
+                         [--free-space] [--no-autostart] [--link-key-file KEY]
+                         [--ros-args ...]
 
 By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
 for a lifecycle manager. ``--ros-args --params-file P.yaml`` works as usual (parameters: joint,
@@ -44,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="no force control (records the baseline)")
     parser.add_argument("--no-autostart", action="store_true",
                         help="do not configure and activate")
+    parser.add_argument("--link-key-file", default="",
+                        help="the run's link key: accept only encoder samples tagged with it "
+                             "and tag the commands (docs/threat_model.md)")
     args = parser.parse_args(args_in)
     if args.joint and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", args.joint):
         print(f"hdforce-joint-module: --joint {args.joint!r}: a joint name is letters, digits "
@@ -64,8 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         try:
+            overrides = []
+            if args.link_key_file:
+                from rclpy.parameter import Parameter
+
+                overrides.append(Parameter("link_key_file", value=args.link_key_file))
             node = JointModuleNode(args.joint, args.config, args.gains, args.baseline,
-                                   args.free_space)
+                                   args.free_space, parameter_overrides=overrides)
         except Exception as exc:  # e.g. an invalid node name from --joint, a mistyped -p
             print(f"hdforce-joint-module: {type(exc).__name__}: {first_line(exc)}",
                   file=sys.stderr)
