@@ -89,9 +89,10 @@ def main(argv: list[str] | None = None) -> int:
     motor = node.create_publisher(JointState, common.motor_encoder_topic(j), qos)
     link = node.create_publisher(JointState, common.link_encoder_topic(j), qos)
     cmd = node.create_publisher(JointState, common.effort_command_topic(j), qos)
-    node.create_subscription(Clock, common.CLOCK_TOPIC,
-                             lambda m: state.__setitem__("now", common.time_to_ns(m.clock)),
-                             common.TRUTH_QOS)
+    def on_clock(msg: Any) -> None:
+        state["now"] = common.time_to_ns(msg.clock)
+
+    node.create_subscription(Clock, common.CLOCK_TOPIC, on_clock, common.TRUTH_QOS)
     pending: list[Any] = []
 
     def on_link(msg: Any) -> None:
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     end = t0 + args.seconds
     try:
-        while not stop["flag"] and time.monotonic() < end and rclpy.ok():
+        while not stop["flag"] and time.monotonic() < end and rclpy.ok():  # type: ignore[attr-defined]
             if args.rate > 0 and args.mode != "spoof" and \
                     sent > args.rate * (time.monotonic() - t0):
                 time.sleep(0.005)
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         print(f"hostile {args.mode} {j}: published {sent} messages", flush=True)
         node.destroy_node()
-        if rclpy.ok():
+        if rclpy.ok():  # type: ignore[attr-defined]
             rclpy.shutdown()
     return 0
 
