@@ -10,7 +10,7 @@ by any process on the domain. The binding is therefore done on the message itsel
 * **Per-run link key.** The runner (``hdforce run``) draws a random 256-bit key for each run
   and hands it to the bridge and the modules in a file only its user can read
   (``--link-key-file``). Every encoder and command message carries, in ``header.frame_id``, a
-  truncated HMAC-SHA256 tag (128 bits, hex) over the topic name, the stamp and every field
+  keyed BLAKE2b tag (a MAC; 128 bits, hex) over the topic name, the stamp and every field
   (names, positions, velocities, efforts). A receiver with a key rejects and counts every
   message whose tag does not verify (``unauthenticated``) before it touches any state; a peer
   restarted with the same key is bound again with no handshake. Without a key (nodes started by
@@ -26,11 +26,13 @@ See ``docs/threat_model.md`` for what this does and does not protect.
 
 from __future__ import annotations
 
+import array
 import hashlib
 import hmac
 import os
 import secrets
 import struct
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -42,6 +44,7 @@ from hdforce.nodes.common import reliable_qos
 KEY_BYTES = 32
 #: Hex characters of a tag in ``header.frame_id`` (128 bits).
 TAG_CHARS = 32
+_BIG_ENDIAN = sys.byteorder == "big"
 #: Most messages taken by one :func:`drain` (keeps a callback bounded under a flood).
 MAX_DRAIN = 5000
 
@@ -79,14 +82,20 @@ def read_key_file(path: str | Path) -> bytes:
         key = bytes.fromhex(text)
     except ValueError:
         raise LinkKeyError(f"{path}: a link key file holds one line of hex digits") from None
-    if len(key) < 16:
-        raise LinkKeyError(f"{path}: the link key is {len(key)} bytes; at least 16 needed")
+    if not 16 <= len(key) <= 64:
+        raise LinkKeyError(f"{path}: the link key is {len(key)} bytes; 16 to 64 needed")
     return key
 
 
 def _floats(values: Any) -> bytes:
-    n = len(values)
-    return struct.pack(f"<I{n}d", n, *values)
+    """Length and little-endian IEEE doubles of a float sequence (rclpy gives array('d'))."""
+    if not isinstance(values, array.array) or values.typecode != "d":
+        values = array.array("d", values)
+    if _BIG_ENDIAN:
+        values = array.array("d", values)
+        values.byteswap()
+    data: bytes = struct.pack("<I", len(values)) + values.tobytes()
+    return data
 
 
 class LinkAuth:
@@ -99,6 +108,8 @@ class LinkAuth:
     """
 
     def __init__(self, key: bytes) -> None:
+        if not 16 <= len(key) <= 64:
+            raise LinkKeyError(f"a link key is 16 to 64 bytes, got {len(key)}")
         self._key = bytes(key)
 
     def tag(self, msg: Any, topic: str) -> str:
@@ -109,7 +120,7 @@ class LinkAuth:
             topic.encode(), b"\x00", struct.pack("<iI", int(s.sec), int(s.nanosec)),
             struct.pack("<I", len(names)), names,
             _floats(msg.position), _floats(msg.velocity), _floats(msg.effort)))
-        return hmac.digest(self._key, data, hashlib.sha256)[:TAG_CHARS // 2].hex()
+        return hashlib.blake2b(data, key=self._key, digest_size=TAG_CHARS // 2).hexdigest()
 
     def sign(self, msg: Any, topic: str) -> None:
         """Write the tag of ``msg`` on ``topic`` into ``msg.header.frame_id``."""
