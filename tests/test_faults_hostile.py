@@ -101,6 +101,10 @@ def check(m: dict[str, Any], clean: dict[str, Any], what: str) -> None:
     assert m["loop"]["cycles"] == pytest.approx(DURATION * 1000 + 1, abs=2)
     assert f["max"] <= 2.0 * f0["max"]
     assert f["rms"] <= 2.0 * f0["rms"]
+    # stronger: the foreign messages never touched a node's state, so the deterministic
+    # lockstep run is bit-identical to the clean one
+    assert f == f0
+    assert m["position_error_rad"] == clean["position_error_rad"]
     for j, s in m["position_error_rad"].items():
         assert s["max"] <= 2.0 * clean["position_error_rad"][j]["max"], j
     assert m["sent"] > 0
