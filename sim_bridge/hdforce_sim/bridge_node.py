@@ -74,7 +74,8 @@ Bad input
 A command is rejected (logged at most once per 2 s per joint and reason, counted per reason in
 ``rejected_<reason>``) when its ``name`` is not ``[<joint>]`` of its topic (``wrong_joint``),
 its ``effort`` does not hold exactly one value (``bad_length``), the value is NaN or infinite
-(``non_finite``), or its stamp is stale (lockstep: not the awaited sample's, nor a repeat of an
+(``non_finite``), it lacks the valid tag of the run's link key when the bridge has one
+(``unauthenticated``; :mod:`hdforce.nodes.publisher_pinning`), or its stamp is stale (lockstep: not the awaited sample's, nor a repeat of an
 answer already received; real time: older than the command held, hence never older than
 the one applied last) or in real time newer than the latest sample (``future``). Accepted
 efforts saturate at the module's configured ``motor_torque_limit`` (counted in ``saturated``).
@@ -85,7 +86,7 @@ Parameters
 ``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
 (wall s; default from ``simulation.command_timeout``), ``startup_timeout`` (wall s),
 ``publish_ground_truth`` (bool), ``config`` (path; used when no Config is given to the
-constructor), ``physics_dt`` and ``control_period`` (s; 0 = from the configuration's
+constructor), ``link_key_file`` (the run's link key; empty: no authentication), ``physics_dt`` and ``control_period`` (s; 0 = from the configuration's
 ``simulation`` section).
 """
 

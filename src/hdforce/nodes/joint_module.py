@@ -20,6 +20,12 @@ came (the other topic moved on to a newer stamp) is rejected and counted; for a 
 non-finite sample the node answers with its *last* motor torque (its last safe state) and says
 so in its log, and the law's state is not touched.
 
+Link key: with the parameter ``link_key_file`` (the run's key), an encoder message without the
+bridge's valid tag is rejected and counted (``unauthenticated``) before it touches any state,
+and every command is tagged (:mod:`hdforce.nodes.publisher_pinning`). The encoder
+subscriptions keep 1000 messages and each callback drains its queue, so a foreign flood cannot
+evict the real sample.
+
 Telemetry (``/<joint>/telemetry``, sensor_msgs/JointState): ``name`` lists the fields of
 :class:`hdforce.control_law.ModuleTelemetry` and ``position`` holds their values, stamped with
 the sample.
