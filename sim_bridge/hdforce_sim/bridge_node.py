@@ -75,10 +75,11 @@ A command is rejected (logged at most once per 2 s per joint and reason, counted
 ``rejected_<reason>``) when its ``name`` is not ``[<joint>]`` of its topic (``wrong_joint``),
 its ``effort`` does not hold exactly one value (``bad_length``), the value is NaN or infinite
 (``non_finite``), it lacks the valid tag of the run's link key when the bridge has one
-(``unauthenticated``; :mod:`hdforce.nodes.publisher_pinning`), or its stamp is stale (lockstep: not the awaited sample's, nor a repeat of an
-answer already received; real time: older than the command held, hence never older than
-the one applied last) or in real time newer than the latest sample (``future``). Accepted
-efforts saturate at the module's configured ``motor_torque_limit`` (counted in ``saturated``).
+(``unauthenticated``; :mod:`hdforce.nodes.publisher_pinning`), or its stamp is stale
+(lockstep: not the awaited sample's, nor a repeat of an answer already received; real time:
+older than the command held, hence never older than the one applied last) or in real time
+newer than the latest sample (``future``). Accepted efforts saturate at the module's
+configured ``motor_torque_limit`` (counted in ``saturated``).
 The run goes on.
 
 Parameters
@@ -86,8 +87,9 @@ Parameters
 ``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
 (wall s; default from ``simulation.command_timeout``), ``startup_timeout`` (wall s),
 ``publish_ground_truth`` (bool), ``config`` (path; used when no Config is given to the
-constructor), ``link_key_file`` (the run's link key; empty: no authentication), ``physics_dt`` and ``control_period`` (s; 0 = from the configuration's
-``simulation`` section).
+constructor), ``link_key_file`` (the run's link key; empty: no authentication),
+``physics_dt`` and ``control_period`` (s; 0 = from the configuration's ``simulation``
+section).
 """
 
 from __future__ import annotations
@@ -306,6 +308,7 @@ class SimBridgeNode(Node):
         self.t0 = 0.0
         self.rt_base_k = 0
         self._log_times: dict[tuple[str, str], float] = {}
+        self._n_rejected = 0
         self.counters: dict[str, int] = {k: 0 for k in (
             "steps", "samples_published", "republished", "commands_accepted", "duplicates",
             *(f"rejected_{r}" for r in REJECT_REASONS), "saturated", "late", "missing",
@@ -460,6 +463,7 @@ class SimBridgeNode(Node):
                 f"[{self.counters[f'rejected_{reason}']} so far]")
 
     def _reject(self, i: int, reason: str, detail: str) -> None:
+        self._n_rejected += 1
         self.counters[f"rejected_{reason}"] += 1
         self._log_reject(self.names[i], reason, detail)
 
@@ -468,8 +472,13 @@ class SimBridgeNode(Node):
             self._on_command(i, msg)
 
         def callback(msg: JointState) -> None:
+            before = self._n_rejected
             self._on_command(i, msg)
-            drain(self.subs[i], one)     # the rest of the queue: a flood must not outrun us
+            if self._n_rejected != before:
+                # Foreign traffic: take the rest of the queue now, so that a flood cannot
+                # outrun the executor and evict the module's command (only then: draining on
+                # every command stalled the lockstep loop in the in-process tests).
+                drain(self.subs[i], one)
         return callback
 
     def _validate(self, i: int, msg: JointState) -> float | None:

@@ -272,13 +272,17 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         return stamp_ns(msg), float(pos), float(vel)
 
     def _on_motor(self, msg: JointState) -> None:
+        before = self.counters.total()
         self._on_half(msg, motor=True)
-        if self._subs:  # the rest of the queue in one go (a flood must not outrun the take)
+        if self.counters.total() != before and self._subs:
+            # a rejected message: take the rest of the queue in one go, so that a flood cannot
+            # outrun the executor and evict the bridge's sample
             drain(self._subs[0], self._on_motor_drained)
 
     def _on_link(self, msg: JointState) -> None:
+        before = self.counters.total()
         self._on_half(msg, motor=False)
-        if self._subs:
+        if self.counters.total() != before and self._subs:
             drain(self._subs[1], self._on_link_drained)
 
     def _on_motor_drained(self, msg: JointState) -> None:
