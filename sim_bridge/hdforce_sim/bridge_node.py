@@ -80,10 +80,12 @@ Bad input
 A command is rejected (logged at most once per 2 s per joint and reason, counted per reason in
 ``rejected_<reason>``) when its ``name`` is not ``[<joint>]`` of its topic (``wrong_joint``),
 its ``effort`` does not hold exactly one value (``bad_length``), the value is NaN or infinite
-(``non_finite``), or its stamp is stale (lockstep: not the awaited sample's, nor a repeat of an
-answer already received; real time: older than the command held, hence never older than
-the one applied last) or in real time newer than the latest sample (``future``). Accepted
-efforts saturate at the module's configured ``motor_torque_limit`` (counted in ``saturated``).
+(``non_finite``), it lacks the valid tag of the run's link key when the bridge has one
+(``unauthenticated``; :mod:`hdforce.nodes.publisher_pinning`), or its stamp is stale
+(lockstep: not the awaited sample's, nor a repeat of an answer already received; real time:
+older than the command held, hence never older than the one applied last) or in real time
+newer than the latest sample (``future``). Accepted efforts saturate at the module's
+configured ``motor_torque_limit`` (counted in ``saturated``).
 The run goes on.
 
 Parameters
@@ -91,12 +93,14 @@ Parameters
 ``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
 (wall s; default from ``simulation.command_timeout``), ``startup_timeout`` (wall s),
 ``publish_ground_truth`` (bool), ``config`` (path; used when no Config is given to the
-constructor), ``physics_dt`` and ``control_period`` (s; 0 = from the configuration's
-``simulation`` section).
+constructor), ``link_key_file`` (the run's link key; empty: no authentication),
+``physics_dt`` and ``control_period`` (s; 0 = from the configuration's ``simulation``
+section).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -115,6 +119,7 @@ from sensor_msgs.msg import JointState
 from hdforce.config import Config, load_config
 from hdforce.errors import ConfigError, SimulationError
 from hdforce.nodes import common
+from hdforce.nodes.publisher_pinning import BOUND_QOS, LinkAuth, drain, read_key_file
 from hdforce_sim.physics import Physics
 
 MODES = ("lockstep", "realtime")
@@ -127,7 +132,8 @@ MAX_CATCH_UP = 10
 #: Lockstep with every module braked: most steps per watchdog tick (keeps signals responsive).
 MAX_FREE_STEPS = 200
 
-REJECT_REASONS = ("wrong_joint", "bad_length", "non_finite", "stale", "future")
+REJECT_REASONS = ("wrong_joint", "bad_length", "non_finite", "stale", "future",
+                  "unauthenticated")
 
 
 def _param_error(name: str, problem: str) -> ConfigError:
@@ -180,7 +186,8 @@ class SimBridgeNode(Node):
                  context: Context | None = None, node_name: str = "sim_bridge",
                  constrained: bool = True, seed: int | None = None,
                  parameter_overrides: Sequence[Parameter] | None = None,
-                 parameter_services: bool = False, **params: Any) -> None:
+                 parameter_services: bool = False, link_key: bytes | None = None,
+                 **params: Any) -> None:
         overrides = list(parameter_overrides or [])
         if mode is not None:
             params["mode"] = mode
@@ -188,7 +195,7 @@ class SimBridgeNode(Node):
         super().__init__(node_name, context=context, parameter_overrides=overrides,
                          start_parameter_services=parameter_services)
         try:
-            self._setup(config, constrained, seed)
+            self._setup(config, constrained, seed, link_key)
         except Exception:
             self.destroy_node()
             raise
@@ -221,7 +228,8 @@ class SimBridgeNode(Node):
             raise _param_error(name, f"must be a string, got {value!r}")
         return value
 
-    def _setup(self, config: Config | None, constrained: bool, seed: int | None) -> None:
+    def _setup(self, config: Config | None, constrained: bool, seed: int | None,
+               link_key: bytes | None = None) -> None:
         D, S, B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_STRING,
                    ParameterType.PARAMETER_BOOL)
         path = self._declare("config", config.path if config is not None else "",
@@ -259,6 +267,12 @@ class SimBridgeNode(Node):
             "older than this (simulation s) goes to the safe state; 0 = never",
             ParameterType.PARAMETER_DOUBLE, 0.0)
         self.max_command_age_ns: int = common.seconds_to_ns(max_age)
+        key_file = self._declare(
+            "link_key_file", "", "the run's link key (hex, owner-only file): commands must "
+            "carry their module's tag and encoder samples are tagged; empty: none", S)
+        if link_key is None and key_file:
+            link_key = read_key_file(key_file)
+        self.auth: LinkAuth | None = LinkAuth(link_key) if link_key is not None else None
         self.wait_for_recorder: bool = self._declare(
             "wait_for_recorder", False, "before the first sample, wait (up to startup_timeout) "
             "until a recorder subscribes to every published topic", B)
@@ -292,12 +306,15 @@ class SimBridgeNode(Node):
         self.applied_ns = [-1] * n              # realtime: stamp of the command last applied
         self.braked = [False] * n
         self.safe_state: list[str] = []
+        #: One entry per module put into the safe state: joint, simulation time (s), why.
+        self.faults: list[dict[str, Any]] = []
         self.last_command_wall = [0.0] * n
         self.wait_start = 0.0
         self.last_publish = 0.0
         self.t0 = 0.0
         self.rt_base_k = 0
         self._log_times: dict[tuple[str, str], float] = {}
+        self._n_rejected = 0
         self.counters: dict[str, int] = {k: 0 for k in (
             "steps", "samples_published", "republished", "commands_accepted", "duplicates",
             *(f"rejected_{r}" for r in REJECT_REASONS), "saturated", "late", "missing",
@@ -320,16 +337,20 @@ class SimBridgeNode(Node):
         self.pub_contact = self._pub(WrenchStamped, common.CONTACT_FORCE_TOPIC, tq)
         self.pub_ee = self._pub(PointStamped, common.END_EFFECTOR_TOPIC, tq)
         self.pub_status = self._pub(DiagnosticArray, common.STATUS_TOPIC, tq)
+        # BOUND_QOS: a foreign flood on a command topic must not evict the module's command.
         self.subs = [
             self.create_subscription(JointState, common.effort_command_topic(j),
-                                     self._command_callback(i), qos,
+                                     self._command_callback(i), BOUND_QOS,
                                      event_callbacks=common.QUIET_SUBSCRIPTION)
             for i, j in enumerate(self.names)]
+        self._cmd_topics = [common.effort_command_topic(j) for j in self.names]
 
         # Preallocated messages (the stamp and values are rewritten each sample)
         self._clock_msg = Clock()
         self._msg_motor = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
         self._msg_link = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
+        self._enc_topics = [(common.motor_encoder_topic(j), common.link_encoder_topic(j))
+                            for j in self.names]
         if self.mode == "lockstep":
             self.timer = self.create_timer(0.01, self._lockstep_tick)
         else:
@@ -373,6 +394,9 @@ class SimBridgeNode(Node):
                 common.set_stamp(m.header.stamp, ns)
                 m.position = [la[i]]
                 m.velocity = [lv[i]] if with_velocity[i] else []
+                if self.auth is not None:
+                    self.auth.sign(self._msg_motor[i], self._enc_topics[i][0])
+                    self.auth.sign(m, self._enc_topics[i][1])
             common.set_stamp(self._clock_msg.clock, ns)
         for i in range(self.n):
             self.pub_motor[i].publish(self._msg_motor[i])
@@ -430,6 +454,7 @@ class SimBridgeNode(Node):
                       + (f", safe state: {', '.join(self.safe_state)}" if self.safe_state else ""))
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
         st.values.append(KeyValue(key="safe_state", value=",".join(self.safe_state)))
+        st.values.append(KeyValue(key="faults", value=json.dumps(self.faults)))
         st.values.append(KeyValue(key="sim_time", value=repr(
             common.ns_to_seconds(self.stamp_ns))))
         arr.status = [st]
@@ -452,17 +477,30 @@ class SimBridgeNode(Node):
                 f"[{self.counters[f'rejected_{reason}']} so far]")
 
     def _reject(self, i: int, reason: str, detail: str) -> None:
+        self._n_rejected += 1
         self.counters[f"rejected_{reason}"] += 1
         self._log_reject(self.names[i], reason, detail)
 
     def _command_callback(self, i: int) -> Callable[[JointState], None]:
-        def callback(msg: JointState) -> None:
+        def one(msg: JointState) -> None:
             self._on_command(i, msg)
+
+        def callback(msg: JointState) -> None:
+            before = self._n_rejected
+            self._on_command(i, msg)
+            if self._n_rejected != before:
+                # Foreign traffic: take the rest of the queue now, so that a flood cannot
+                # outrun the executor and evict the module's command (only then: draining on
+                # every command stalled the lockstep loop in the in-process tests).
+                drain(self.subs[i], one)
         return callback
 
     def _validate(self, i: int, msg: JointState) -> float | None:
         """The saturated motor torque of a well-formed command, or None (rejected, counted)."""
         joint = self.names[i]
+        if self.auth is not None and not self.auth.verify(msg, self._cmd_topics[i]):
+            self._reject(i, "unauthenticated", "no valid tag of the module's link key")
+            return None
         if len(msg.name) != 1 or msg.name[0] != joint:
             self._reject(i, "wrong_joint", f"name {list(msg.name)!r}, expected [{joint!r}]")
             return None
@@ -503,6 +541,8 @@ class SimBridgeNode(Node):
         self.braked[i] = True
         self.physics.set_brake(i, True)
         self.safe_state.append(self.names[i])
+        self.faults.append({"joint": self.names[i], "t": common.ns_to_seconds(self.stamp_ns),
+                            "why": why})
         self.counters["timeouts"] += 1
         self.get_logger().error(
             f"{self.names[i]}: {why}; safe state at t = "
