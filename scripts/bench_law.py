@@ -9,11 +9,11 @@ the same statistics for the parts it is made of, each timed alone on the same in
 ``estimator``      ``TorqueEstimator.estimate`` (eq. 14, the configured wave-generator mode)
 ``rbf``            ``RbfCompensator.outputs`` + ``adapt`` (eqs. 28-44)
 ``nominal``        ``LocalNominalModel.terms`` (the nominal model row, eqs. 20-21)
-``J_phi``          ``ConstraintFunction.jacobian`` at the module's assumed configuration
+``J_phi``          ``Constraint.jacobian`` at the module's assumed configuration
                    (what ``update`` calls for τ_d)
 
 and the float fast paths a per-step caller can use instead (same numbers to round-off):
-``TaskReference.at_lists`` and ``ConstraintFunction.jacobian_float``.
+``TaskReference.at_lists`` and ``Constraint.jacobian_float``.
 
 The samples follow the reference (link angle q_d(t) plus a small deterministic wiggle, motor
 angle N (q + 1.7 mrad)), one per millisecond from t = 0. Timing is wall clock per call

@@ -222,7 +222,7 @@ def test_clock_and_constraint_ground_truth_on_the_wall() -> None:
     """Config a on its wall, held with a wrong gravity feedforward: the wall carries a force.
     /clock ticks with the samples; τ_c = J_Φᵀ f with J_Φ from hdforce.kinematics; the contact
     force F gives τ_c = J_pᵀ F."""
-    from hdforce.kinematics import ConstraintFunction
+    from hdforce.constraints import make_constraint
 
     cfg = mismatched_config()
     res = run_bridge(cfg, holders(cfg), duration=0.05)
@@ -230,7 +230,7 @@ def test_clock_and_constraint_ground_truth_on_the_wall() -> None:
     stamps = [k * PERIOD_NS for k in range(51)]
     assert once(rec.clock, res.bridge_counters["republished"]) == stamps
     assert [s for s, _ in rec.tau_c] == stamps
-    phi = ConstraintFunction(cfg.constraint, cfg.plant)
+    phi = make_constraint(cfg.constraint, cfg.plant)
     forces = np.array([f for _, f in rec.force])
     assert np.max(np.abs(forces)) > 0.1          # the wall does carry the mismatch
     for (_, q, _, _), (_, tau_c), (_, f), (_, fx, fy) in zip(

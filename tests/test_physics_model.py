@@ -274,7 +274,7 @@ def test_joint_cosine_on_a_base_mounted_module_holds_its_absolute_angle() -> Non
                          "coefficient": 0.5}
     cfg = parse_config(raw, "base_cosine")
     ph = Physics(cfg)
-    assert ph.built.cosine_angle == pytest.approx(1.0, abs=1e-15)
+    assert ph.built.held_angle == pytest.approx(1.0, abs=1e-15)
     hold = ph.ground_truth().joint_torque / 100.0
     r_seen = []
     for k in range(400):

@@ -305,8 +305,8 @@ def _total_energy(ph: Physics, ref: Ref) -> tuple[float, float]:
     kin, grav = ref.energy(x, xd)
     q = ref.module_T() @ x[2:]
     spring = sum(ref.spring_energy(i, x[i] / ref.N[i] - q[i]) for i in range(2))
-    if ph.built.slider_dadr >= 0:  # the slider's kinetic energy (gravity compensated)
-        kin += 0.5 * ph.model.body("slider").mass[0] * d.qvel[ph.built.slider_dadr] ** 2
+    if len(ph.built.slider_dadr):  # the slider's kinetic energy (gravity compensated)
+        kin += 0.5 * ph.model.body("slider").mass[0] * d.qvel[ph.built.slider_dadr[0]] ** 2
     return kin + grav + spring, kin
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from hdforce.config import Config, load_config, parse_config
+from hdforce.constraints import make_constraint
 from hdforce.errors import ConfigError
-from hdforce.kinematics import ConstraintFunction
 from hdforce.reference import ModuleReference, TaskReference, quintic_blend
 
 CONFIG_A = load_config("config/config_a.yaml")
@@ -27,7 +27,7 @@ def times(step: float = 0.01, end: float = 12.0) -> np.ndarray:
 def test_reference_stays_on_the_surface(name: str) -> None:
     cfg = CONFIGS[name]
     ref = TaskReference(cfg)
-    phi = ConstraintFunction(cfg.constraint, cfg.nominal)
+    phi = make_constraint(cfg.constraint, cfg.nominal)
     worst = max(abs(phi.phi(ref.at(float(t)).q_d)) for t in times())
     assert worst <= 1e-12
 
@@ -254,7 +254,7 @@ FAST_CASES = [
 def test_float_constraint_paths_equal_the_numpy_paths(mountings: tuple[str, ...],
                                                       constraint: dict[str, object]) -> None:
     cfg = _chain(mountings, constraint)
-    phi = ConstraintFunction(cfg.constraint, cfg.nominal)
+    phi = make_constraint(cfg.constraint, cfg.nominal)
     rng = np.random.default_rng(3)
     n = len(mountings)
     for _ in range(40):
@@ -294,7 +294,7 @@ def test_reference_float_path_matches_a_numpy_reimplementation() -> None:
     """TaskReference.at (plain floats) against eqs. 75-80 rebuilt with the numpy methods."""
     cfg = CONFIG_A
     ref = TaskReference(cfg)
-    phi = ConstraintFunction(cfg.constraint, cfg.nominal)
+    phi = make_constraint(cfg.constraint, cfg.nominal)
     k = ref.on_index
     for t in np.arange(0.0, 6.0, 0.037):
         p = ref.at(float(t))

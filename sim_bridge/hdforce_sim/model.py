@@ -16,13 +16,14 @@ Layout (planar, x-y plane, every hinge axis z, gravity ``config.plant.gravity``)
 * A motor actuator ``<name>/motor`` (gear 1, motor-side torque, unlimited: saturation is done
   by :class:`hdforce_sim.physics.Physics`) on each rotor hinge.
 * Site ``end_effector`` at the end of the last link.
-* Constraint (bilateral, frictionless, DESIGN §5):
-  ``line``: a light slider body (1e-3 kg, gravity compensated) on a slide joint along the line,
-  ``connect`` equality between the end-effector site and the slider's site;
-  ``circle``: the same slider on a hinge arm of the circle's radius about its center;
-  ``joint_cosine``: a ``joint`` equality holding the zero set ``q_j = q*`` of the module angle
-  (for a base-mounted module 1, ``r_1 = q* - r_0`` through the polynomial coefficients).
-  Equalities use solref ``(2 physics_dt, 1)`` and solimp ``(0.9999, 0.9999, 0.001)``.
+* Constraint (bilateral, frictionless, docs/design.md "The simulated robot"): the mechanism
+  the constraint type describes (:meth:`hdforce.constraints.base.Constraint.placement`, plain
+  data), built here without naming a type: light slider bodies (``SLIDER_MASS``, gravity
+  compensated), each on one slide or hinge joint, ``connect`` equalities between pairs of
+  sites (one of them the end-effector site), and for a held module angle ``q_j = q*`` a
+  ``joint`` equality on the relative angles (``q = T r``: ``r_j = q* - r_k`` when q_j also
+  contains one other relative angle r_k). Equalities use solref ``(2 physics_dt, 1)`` and
+  solimp ``(0.9999, 0.9999, 0.001)``.
 * RK4 integrator at ``physics_dt``; contacts disabled (there are no collision geoms).
 """
 
@@ -36,9 +37,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hdforce.config import Config
+from hdforce.constraints import Constraint, Placement, make_constraint
 from hdforce.errors import SimulationError
 from hdforce.harmonic_drive import Compliance
-from hdforce.kinematics import ConstraintFunction, PlanarChain
+from hdforce.kinematics import PlanarChain
 
 from .passive import MAXN, PassiveParams, callback_suspended
 
@@ -48,7 +50,7 @@ IntArray = NDArray[np.int64]
 SLIDER_MASS = 1e-3
 #: Inertia (kg·m²) of the slider body about its center of mass.
 SLIDER_INERTIA = 1e-8
-#: Equality impedance (DESIGN §5).
+#: Equality impedance (docs/design.md, "The simulated robot").
 SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
 #: Brake natural frequency times physics_dt (RK4 is accurate well below 1).
 BRAKE_OMEGA_DT = 0.5
@@ -62,34 +64,38 @@ class BuiltModel:
     ----------
     model : mujoco.MjModel
     chain : PlanarChain
-    phi : ConstraintFunction
+    phi : Constraint
+        The configured constraint's Φ (also when free space was built).
     constraint : str
-        ``line``, ``circle``, ``joint_cosine`` or ``none`` (what was built).
+        The type that was built (``none`` for free space).
+    placement : Placement
+        The mechanism that was built.
     rotor_qadr, rotor_dadr, link_qadr, link_dadr : (n,) int arrays
         qpos / qvel addresses of each module's rotor and link hinges.
     actuator : (n,) int array
         Actuator id of each module's motor.
-    slider_qadr, slider_dadr : int
-        Address of the slider's joint, -1 without one.
+    slider_qadr, slider_dadr : (k,) int arrays
+        qpos / qvel addresses of the placement's slider joints (in its order; empty without).
     ee_site : int
         Site id of the end effector.
-    cosine_angle : float
-        The held module angle q* of a ``joint_cosine`` constraint (rad), NaN otherwise.
+    held_angle : float
+        The held module angle q* (rad) of a placement with a hold, NaN otherwise.
     """
 
     model: mujoco.MjModel
     chain: PlanarChain
-    phi: ConstraintFunction
+    phi: Constraint
     constraint: str
+    placement: Placement
     rotor_qadr: IntArray
     rotor_dadr: IntArray
     link_qadr: IntArray
     link_dadr: IntArray
     actuator: IntArray
-    slider_qadr: int
-    slider_dadr: int
+    slider_qadr: IntArray
+    slider_dadr: IntArray
     ee_site: int
-    cosine_angle: float
+    held_angle: float
 
 
 def _inertial(body: mujoco.MjsBody, mass: float, com: float, inertia: float) -> None:
@@ -119,8 +125,10 @@ def build_model(config: Config, constrained: bool = True) -> BuiltModel:
         raise SimulationError(f"{config.path}: plant.modules: at most {MAXN} modules can be "
                               f"simulated, got {n}")
     chain = PlanarChain(robot)
-    phi = ConstraintFunction(config.constraint, robot)
+    phi = make_constraint(config.constraint, robot)
     ctype = config.constraint.type if constrained else "none"
+    q0 = [config.initial.q[m] for m in robot.names]
+    placement = phi.placement(q0) if constrained else Placement()
     dt = config.simulation.physics_dt
 
     spec = mujoco.MjSpec()
@@ -156,53 +164,7 @@ def build_model(config: Config, constrained: bool = True) -> BuiltModel:
         prev_length = ln.length
     parent.add_site(name="end_effector", pos=[prev_length, 0.0, 0.0])
 
-    c = config.constraint
-    cosine_angle = math.nan
-    solref = [2.0 * dt, 1.0]
-    if ctype in ("line", "circle"):
-        if ctype == "line":
-            tangent = [-c.normal[1], c.normal[0], 0.0]
-            slider = world.add_body(name="slider", pos=[c.point[0], c.point[1], 0.0])
-            _inertial(slider, SLIDER_MASS, 0.0, SLIDER_INERTIA)
-            slider.add_joint(name="slider/slide", type=mujoco.mjtJoint.mjJNT_SLIDE,
-                             axis=tangent)
-            slider.add_site(name="slider", pos=[0.0, 0.0, 0.0])
-        else:
-            slider = world.add_body(name="slider", pos=[c.center[0], c.center[1], 0.0])
-            _inertial(slider, SLIDER_MASS, c.radius, SLIDER_INERTIA)
-            slider.add_joint(name="slider/arm", type=mujoco.mjtJoint.mjJNT_HINGE,
-                             axis=[0.0, 0.0, 1.0])
-            slider.add_site(name="slider", pos=[c.radius, 0.0, 0.0])
-        slider.gravcomp = 1.0
-        eq = spec.add_equality(name="constraint", type=mujoco.mjtEq.mjEQ_CONNECT,
-                               objtype=mujoco.mjtObj.mjOBJ_SITE, name1="end_effector",
-                               name2="slider")
-        eq.data = np.zeros(len(eq.data))
-        eq.solref = solref
-        eq.solimp = list(SOLIMP)
-    elif ctype == "joint_cosine":
-        j = phi.joint_index
-        q0 = config.initial.q[c.joint]
-        base_angle = math.acos(-c.offset / c.coefficient)
-        # cos is even and 2 pi periodic: the zero set nearest the initial angle.
-        cands = [s * base_angle + 2.0 * math.pi * k for s in (1.0, -1.0) for k in (-1, 0, 1)]
-        cosine_angle = min(cands, key=lambda a: abs(a - q0))
-        row = chain.T[j]
-        others = [k for k in range(n) if k != j and abs(row[k]) > 1e-12]
-        if abs(row[j] - 1.0) > 1e-12 or len(others) > 1 or any(
-                abs(row[k] - 1.0) > 1e-12 for k in others):
-            raise SimulationError(f"{config.path}: constraint.joint: cannot hold module "
-                                  f"{c.joint!r} with one joint equality")
-        eq = spec.add_equality(name="constraint", type=mujoco.mjtEq.mjEQ_JOINT,
-                               objtype=mujoco.mjtObj.mjOBJ_JOINT, name1=f"{c.joint}/link")
-        poly = np.zeros(len(eq.data))
-        poly[0] = cosine_angle
-        if others:
-            poly[1] = -1.0
-            eq.name2 = f"{robot.modules[others[0]].name}/link"
-        eq.data = poly
-        eq.solref = solref
-        eq.solimp = list(SOLIMP)
+    held_angle = _add_placement(spec, placement, chain, robot.names, 2.0 * dt, config.path)
     try:
         with callback_suspended():
             model = spec.compile()
@@ -219,19 +181,71 @@ def build_model(config: Config, constrained: bool = True) -> BuiltModel:
     lnk = [jnt(f"{m}/link") for m in names]
     acts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{m}/motor")
             for m in names]
-    sq, sd = -1, -1
-    if ctype in ("line", "circle"):
-        sq, sd = jnt("slider/slide" if ctype == "line" else "slider/arm")
+    sliders = [jnt(f"{b.name}/{b.joint}") for b in placement.bodies]
     return BuiltModel(
-        model=model, chain=chain, phi=phi, constraint=ctype,
+        model=model, chain=chain, phi=phi, constraint=ctype, placement=placement,
         rotor_qadr=np.array([a for a, _ in rot], dtype=np.int64),
         rotor_dadr=np.array([b for _, b in rot], dtype=np.int64),
         link_qadr=np.array([a for a, _ in lnk], dtype=np.int64),
         link_dadr=np.array([b for _, b in lnk], dtype=np.int64),
         actuator=np.array(acts, dtype=np.int64),
-        slider_qadr=sq, slider_dadr=sd,
+        slider_qadr=np.array([a for a, _ in sliders], dtype=np.int64),
+        slider_dadr=np.array([b for _, b in sliders], dtype=np.int64),
         ee_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
-        cosine_angle=cosine_angle)
+        held_angle=held_angle)
+
+
+_SLIDER_AXES = {"slide_x": (mujoco.mjtJoint.mjJNT_SLIDE, [1.0, 0.0, 0.0]),
+                "slide_y": (mujoco.mjtJoint.mjJNT_SLIDE, [0.0, 1.0, 0.0]),
+                "hinge": (mujoco.mjtJoint.mjJNT_HINGE, [0.0, 0.0, 1.0])}
+
+
+def _add_placement(spec: mujoco.MjSpec, placement: Placement, chain: PlanarChain,
+                   names: tuple[str, ...], timeconst: float, path: str) -> float:
+    """Add the constraint's mechanism to ``spec``; the held module angle (rad) or NaN."""
+    solref = [timeconst, 1.0]
+    bodies = {"world": spec.worldbody}
+    for sb in placement.bodies:
+        body = bodies[sb.parent].add_body(
+            name=sb.name, pos=[sb.pos[0], sb.pos[1], 0.0],
+            quat=[math.cos(0.5 * sb.angle), 0.0, 0.0, math.sin(0.5 * sb.angle)])
+        body.explicitinertial = True
+        body.mass = SLIDER_MASS
+        body.ipos = [sb.com[0], sb.com[1], 0.0]
+        body.inertia = [SLIDER_INERTIA] * 3
+        body.gravcomp = 1.0
+        kind, axis = _SLIDER_AXES[sb.joint]
+        body.add_joint(name=f"{sb.name}/{sb.joint}", type=kind, axis=axis)
+        for site, (x, y) in sb.sites:
+            body.add_site(name=site, pos=[x, y, 0.0])
+        bodies[sb.name] = body
+    for site1, site2 in placement.connects:
+        eq = spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                               name1=site1, name2=site2)
+        eq.data = np.zeros(len(eq.data))
+        eq.solref = solref
+        eq.solimp = list(SOLIMP)
+    if placement.hold is None:
+        return math.nan
+    j, angle = placement.hold
+    # q_j = T[j] r: one joint equality holds it when q_j = r_j (+ r_k for one other k)
+    row = chain.T[j]
+    others = [k for k in range(chain.n) if k != j and abs(row[k]) > 1e-12]
+    if abs(row[j] - 1.0) > 1e-12 or len(others) > 1 or any(
+            abs(row[k] - 1.0) > 1e-12 for k in others):
+        raise SimulationError(f"{path}: constraint.joint: cannot hold module "
+                              f"{names[j]!r} with one joint equality")
+    eq = spec.add_equality(name="constraint", type=mujoco.mjtEq.mjEQ_JOINT,
+                           objtype=mujoco.mjtObj.mjOBJ_JOINT, name1=f"{names[j]}/link")
+    poly = np.zeros(len(eq.data))
+    poly[0] = angle
+    if others:
+        poly[1] = -1.0
+        eq.name2 = f"{names[others[0]]}/link"
+    eq.data = poly
+    eq.solref = solref
+    eq.solimp = list(SOLIMP)
+    return angle
 
 
 def compliances(config: Config) -> tuple[Compliance, ...]:

@@ -221,19 +221,10 @@ class Physics:
         qpos[b.rotor_qadr] = self._N * (q0 + delta0)
         qvel[b.link_dadr] = rd0
         qvel[b.rotor_dadr] = self._N * qd0
-        if b.constraint in ("line", "circle"):
-            p = self._chain.end_effector(q0)
-            v = self._chain.end_effector_jacobian(q0) @ qd0
-            c = cfg.constraint
-            if b.constraint == "line":
-                t = np.array([-c.normal[1], c.normal[0]])
-                qpos[b.slider_qadr] = float(t @ (p - np.asarray(c.point)))
-                qvel[b.slider_dadr] = float(t @ v)
-            else:
-                rel = p - np.asarray(c.center)
-                qpos[b.slider_qadr] = math.atan2(rel[1], rel[0])
-                rho2 = float(rel @ rel)
-                qvel[b.slider_dadr] = float(rel[0] * v[1] - rel[1] * v[0]) / rho2
+        if len(b.slider_qadr):
+            sq, sv = b.phi.slider_state(q0.tolist(), qd0.tolist())
+            qpos[b.slider_qadr] = sq
+            qvel[b.slider_dadr] = sv
         return qpos, qvel
 
     def reset(self) -> None:

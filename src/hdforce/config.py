@@ -35,6 +35,7 @@ from typing import Any, Literal
 
 import yaml
 
+from hdforce.constraints import ConstraintParams, parse_constraint
 from hdforce.errors import ConfigError
 
 _MISSING = object()
@@ -373,41 +374,8 @@ class RobotParams:
 # Constraint
 
 
-@dataclass(frozen=True)
-class ConstraintParams:
-    """The bilateral, frictionless constraint Φ(q) = 0 (eq. 16) and how f is scaled.
-
-    ``type`` is one of:
-
-    ``line``
-        Φ = n·(p - point) with the unit normal ``normal``; p is the end-effector position.
-        f is the normal force (N) along n (the paper's eq. 74 is the line x = 1).
-    ``circle``
-        Φ = |p - center| - radius; f is the radial force (N).
-    ``joint_cosine``
-        Φ = offset + coefficient·cos(q_joint) on one module's link-side angle (the paper's
-        configuration b: l1 + l2 cos q2 - 1.5). Its zero set is a fixed angle of that joint,
-        which the simulator holds; f is the multiplier of this Φ (N when Φ is in metres).
-    ``none``
-        Free space (used for the free-space baseline of eq. 15).
-
-    The constraint is bilateral (the end effector rides in a frictionless slot) because the
-    paper's desired force changes sign (DESIGN section 5).
-    """
-
-    type: Literal["line", "circle", "joint_cosine", "none"]
-    point: tuple[float, float] = (0.0, 0.0)
-    normal: tuple[float, float] = (1.0, 0.0)
-    center: tuple[float, float] = (0.0, 0.0)
-    radius: float = 1.0
-    joint: str = ""
-    offset: float = 0.0
-    coefficient: float = 1.0
-
-    @property
-    def active(self) -> bool:
-        """True unless the type is ``none`` (free space)."""
-        return self.type != "none"
+# ConstraintParams (the base of every type's parameters) and each type's schema and parser live
+# in hdforce.constraints, one module per type; see hdforce.constraints.REGISTRY.
 
 
 # --------------------------------------------------------------------------------------------
@@ -871,39 +839,7 @@ def _parse_nominal(plant_node: _Node, nominal: Any, file: str) -> RobotParams:
 
 
 def _parse_constraint(n: _Node, robot: RobotParams) -> ConstraintParams:
-    kind = n.string("type", choices=("line", "circle", "joint_cosine", "none"))
-    if kind == "line":
-        normal = n.vector("normal", 2)
-        norm = math.hypot(*normal)
-        if norm < 1e-12:
-            raise n.error("normal", "must not be zero")
-        c = ConstraintParams(type="line", point=_pair(n.vector("point", 2)),
-                             normal=(normal[0] / norm, normal[1] / norm))
-    elif kind == "circle":
-        c = ConstraintParams(type="circle", center=_pair(n.vector("center", 2)),
-                             radius=n.number("radius", gt=0))
-    elif kind == "joint_cosine":
-        joint = n.string("joint")
-        if joint not in robot.names:
-            raise n.error("joint", f"unknown joint {joint!r}; known: {', '.join(robot.names)}")
-        offset = n.number("offset")
-        coefficient = n.number("coefficient")
-        if coefficient == 0.0 or abs(offset / coefficient) >= 1.0:
-            raise n.error("coefficient", "offset + coefficient*cos(q) = 0 has no regular "
-                                         "solution (need |offset/coefficient| < 1)")
-        if robot.modules[robot.index(joint)].mounting == "base" and robot.index(joint) > 1:
-            raise n.error("joint", "a joint_cosine constraint on a base-mounted module is "
-                                   "supported for the first two modules only")
-        c = ConstraintParams(type="joint_cosine", joint=joint, offset=offset,
-                             coefficient=coefficient)
-    else:
-        c = ConstraintParams(type="none")
-    n.finish()
-    return c
-
-
-def _pair(v: tuple[float, ...]) -> tuple[float, float]:
-    return (v[0], v[1])
+    return parse_constraint(n, robot)
 
 
 def _parse_signal(n: _Node, allow_on_constraint: bool) -> Signal:

@@ -38,10 +38,10 @@ from numpy.typing import NDArray
 
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
+from hdforce.constraints import make_constraint
 from hdforce.dynamics import ChainDynamics
 from hdforce.estimator import TorqueEstimator
 from hdforce.gains import Gains
-from hdforce.kinematics import ConstraintFunction
 from hdforce.rbf import RbfCompensator
 from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
 
@@ -224,7 +224,7 @@ class JointModuleLaw:
         self.estimator = TorqueEstimator(mod, ctrl.estimator)
         self.reference = TaskReference(config)
         self.nominal = LocalNominalModel(config, joint)
-        self.constraint = ConstraintFunction(config.constraint, config.nominal)
+        self.constraint = make_constraint(config.constraint, config.nominal)
         self.baseline = baseline
         self.baseline_index = baseline.index(joint) if baseline is not None else -1
         self.force_control = baseline is not None and self.constraint.active

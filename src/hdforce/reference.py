@@ -12,9 +12,9 @@ Signals (``config.task.references[joint]``, :class:`~hdforce.config.Signal`)
 ``on_constraint``
     The angle of that module which puts the arm on the constraint Φ(q) = 0 given the other
     modules' references (eq. 76 for config a). Solved by Newton
-    (:meth:`~hdforce.kinematics.ConstraintFunction.solve_for_jacobian_float`, the plain-float
-    form of :meth:`~hdforce.kinematics.ConstraintFunction.solve_for`, |Φ| < 1e-13) started from the
-    previous call's solution (advanced by its second-order Taylor step when the previous
+    (:meth:`~hdforce.constraints.base.ConstraintBase.solve_for_jacobian_float`, the
+    plain-float form of :meth:`~hdforce.constraints.base.ConstraintBase.solve_for`,
+    |Φ| < 1e-13) started from the previous call's solution (advanced by its second-order Taylor step when the previous
     call is less than 0.1 s away), or from the module's initial angle
     ``config.initial.q[joint]`` on the first call and after :meth:`TaskReference.reset`:
     the branch of the initial state is followed continuously. (Newton from the initial
@@ -64,8 +64,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hdforce.config import Config, Signal
+from hdforce.constraints import make_constraint
 from hdforce.errors import ConfigError
-from hdforce.kinematics import ConstraintFunction
 
 FloatArray = NDArray[np.float64]
 
@@ -197,7 +197,7 @@ class TaskReference:
         self.q0 = np.array([config.initial.q[j] for j in self.names], dtype=np.float64)
         self._q0: list[float] = self.q0.tolist()
         self.signals = tuple(config.task.references[j] for j in self.names)
-        self.constraint = ConstraintFunction(config.constraint, config.nominal)
+        self.constraint = make_constraint(config.constraint, config.nominal)
         on = [i for i, s in enumerate(self.signals) if s.type == "on_constraint"]
         self.on_index = on[0] if on else -1
         self._fixed_angle: float | None = None
@@ -209,17 +209,17 @@ class TaskReference:
         if self.on_index >= 0:
             joint = self.names[self.on_index]
             key = f"task.references.{joint}"
-            c = config.constraint
-            if c.type == "none":
+            c = self.constraint
+            if not c.active:
                 raise ConfigError(self._file, key, "on_constraint needs a constraint "
                                                    "(constraint.type is none)")
-            if c.type == "joint_cosine":
-                if self.constraint.joint_index != self.on_index:
+            if c.held_joint >= 0:
+                if c.held_joint != self.on_index:
                     raise ConfigError(self._file, key,
-                                      f"the joint_cosine constraint is on {c.joint}, not on "
-                                      f"{joint}: on_constraint cannot move it")
-                self._fixed_angle = self._nearest_cosine_root(c.offset, c.coefficient,
-                                                              float(self.q0[self.on_index]))
+                                      f"the {c.params.type} constraint is on "
+                                      f"{self.names[c.held_joint]}, not on {joint}: "
+                                      f"on_constraint cannot move it")
+                self._fixed_angle = c.held_angle(float(self.q0[self.on_index]))
             else:
                 try:
                     self.at(0.0)
@@ -235,16 +235,6 @@ class TaskReference:
         self._last_t = math.nan
         self._last_rate = 0.0
         self._last_acc = 0.0
-
-    @staticmethod
-    def _nearest_cosine_root(offset: float, coefficient: float, q0: float) -> float:
-        """The root of ``offset + coefficient cos q`` nearest ``q0`` (rad)."""
-        base = math.acos(-offset / coefficient)
-        cands = []
-        for r in (base, -base):
-            k = round((q0 - r) / (2.0 * math.pi))
-            cands.append(r + 2.0 * math.pi * k)
-        return min(cands, key=lambda c: abs(c - q0))
 
     @property
     def fixed_angle(self) -> float | None:
