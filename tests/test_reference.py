@@ -215,79 +215,8 @@ def test_warm_start_history_does_not_change_the_answer() -> None:
     assert c.q_d.tobytes() == TaskReference(CONFIG_A).at(0.0).q_d.tobytes()
 
 
-# ---------------------------------------------------------------- float fast paths
-
-
-def _chain(mountings: tuple[str, ...], constraint: dict[str, object]) -> Config:
-    """config_a's modules repeated to ``len(mountings)`` links with these mountings."""
-    raw = copy.deepcopy(CONFIG_A.raw)
-    proto = raw["plant"]["modules"]
-    mods = []
-    for k, mount in enumerate(mountings):
-        m = copy.deepcopy(proto[k % len(proto)])
-        m["name"] = f"joint{k + 1}"
-        m["mounting"] = mount
-        m["link"]["length"] = 0.7 + 0.15 * k
-        mods.append(m)
-    raw["plant"]["modules"] = mods
-    raw["constraint"] = constraint
-    names = [m["name"] for m in mods]
-    raw["task"]["references"] = {nm: {"type": "constant", "value": 0.3 * k}
-                                 for k, nm in enumerate(names)}
-    raw["initial_state"] = {"q": {nm: 0.5 for nm in names}, "qdot": {nm: 0.0 for nm in names}}
-    return parse_config(raw, CONFIG_A.path)
-
-
-FAST_CASES = [
-    (("serial", "base"), {"type": "line", "point": [1.0, 0.0], "normal": [1.0, 0.0]}),
-    (("serial", "serial"), {"type": "line", "point": [0.2, 0.4], "normal": [0.6, 0.8]}),
-    (("serial", "base", "serial"), {"type": "line", "point": [0.3, -0.1], "normal": [0.8, -0.6]}),
-    (("serial", "base", "base"), {"type": "circle", "center": [0.4, 0.3], "radius": 0.5}),
-    (("serial", "serial", "serial"), {"type": "circle", "center": [-0.2, 0.1], "radius": 1.1}),
-    (("serial", "serial"), {"type": "joint_cosine", "joint": "joint2", "offset": 0.425,
-                            "coefficient": 0.85}),
-    (("serial", "base"), {"type": "none"}),
-]
-
-
-@pytest.mark.parametrize(("mountings", "constraint"), FAST_CASES)
-def test_float_constraint_paths_equal_the_numpy_paths(mountings: tuple[str, ...],
-                                                      constraint: dict[str, object]) -> None:
-    cfg = _chain(mountings, constraint)
-    phi = make_constraint(cfg.constraint, cfg.nominal)
-    rng = np.random.default_rng(3)
-    n = len(mountings)
-    for _ in range(40):
-        q = rng.uniform(-3.0, 3.0, n)
-        ql = q.tolist()
-        f, J = phi.phi_jacobian_float(ql)
-        assert f == pytest.approx(phi.phi(q), abs=1e-12)
-        assert phi.phi_float(ql) == pytest.approx(phi.phi(q), abs=1e-12)
-        np.testing.assert_allclose(J, phi.jacobian(q), atol=1e-12, rtol=0)
-        np.testing.assert_allclose(phi.jacobian_float(ql), phi.jacobian(q), atol=1e-12, rtol=0)
-        np.testing.assert_allclose(phi.hessian_float(ql), phi.hessian(q), atol=1e-12, rtol=0)
-        v = rng.uniform(-2.0, 2.0, n)
-        assert phi.hessian_quadratic_float(ql, v.tolist()) == pytest.approx(
-            float(v @ phi.hessian(q) @ v), abs=1e-12)
-    if not phi.active:
-        return
-    # Newton on a reachable point: perturb a point on the surface, solve both ways
-    k = n - 1
-    hits = 0
-    for _ in range(40):
-        q = rng.uniform(-3.0, 3.0, n)
-        try:
-            xn = phi.solve_for(k, q)
-        except ValueError:
-            with pytest.raises(ValueError, match=f"cannot put joint {k}"):
-                phi.solve_for_float(k, q.tolist())
-            continue
-        xf, Jf = phi.solve_for_jacobian_float(k, q.tolist())
-        np.testing.assert_allclose(xf, xn, atol=1e-12, rtol=0)
-        np.testing.assert_allclose(Jf, phi.jacobian(xn), atol=1e-12, rtol=0)
-        assert xf == phi.solve_for_float(k, q.tolist())
-        hits += 1
-    assert hits > 0
+# Φ, J_Φ and the Hessian of every constraint type are checked against finite differences in
+# tests/test_constraints.py.
 
 
 def test_reference_float_path_matches_a_numpy_reimplementation() -> None:

@@ -14,8 +14,8 @@ Signals (``config.task.references[joint]``, :class:`~hdforce.config.Signal`)
     modules' references (eq. 76 for config a). Solved by Newton
     (:meth:`~hdforce.constraints.base.ConstraintBase.solve_for_jacobian_float`, the
     plain-float form of :meth:`~hdforce.constraints.base.ConstraintBase.solve_for`,
-    |Φ| < 1e-13) started from the previous call's solution (advanced by its second-order Taylor step when the previous
-    call is less than 0.1 s away), or from the module's initial angle
+    |Φ| < 1e-13) started from the previous call's solution (advanced by its second-order
+    Taylor step when the previous call is less than 0.1 s away), or from the module's initial angle
     ``config.initial.q[joint]`` on the first call and after :meth:`TaskReference.reset`:
     the branch of the initial state is followed continuously. (Newton from the initial
     angle at every call would make ``at(t)`` history-free but cost 2-3 times more; with the
