@@ -69,7 +69,7 @@ def make_echo(names: list[str], context: Any) -> Any:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes import common
+    from hdforce import ros_common as common
 
     class Echo(Node):
         def __init__(self) -> None:
@@ -112,7 +112,7 @@ def echo_main(names: list[str]) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from hdforce.nodes.common import ensure_local_discovery
+    from hdforce.ros_common import ensure_local_discovery
 
     stop = {"now": False}
 
@@ -142,7 +142,7 @@ def run_lockstep(config: Any, cycles: int, cross_process: bool, truth: bool) -> 
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
 
-    from hdforce.nodes.common import ensure_local_discovery
+    from hdforce.ros_common import ensure_local_discovery
 
     names = list(config.joint_names)
     ensure_local_discovery()

@@ -39,7 +39,7 @@ def pong() -> int:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import CONTROL_QOS
+    from hdforce.ros_common import CONTROL_QOS
 
     rclpy.init()
     node = Node("bench_pong")
@@ -66,7 +66,7 @@ def ping_pong(count: int) -> tuple[float, float]:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import CONTROL_QOS, joint_state
+    from hdforce.ros_common import CONTROL_QOS, joint_state
 
     child = subprocess.Popen([sys.executable, __file__, "--pong"], env=dict(os.environ))
     ctx = Context()
@@ -109,7 +109,8 @@ def ping_pong(count: int) -> tuple[float, float]:
 def lockstep_rtf(duration: float, in_process: bool) -> tuple[float, int, int]:
     """(real-time factor, cycles, missed commands) of a constrained config-a run."""
     from hdforce.config import load_config
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.controller_gains import gains_for
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
     cfg = load_config(ROOT / "config" / "config_a.yaml")

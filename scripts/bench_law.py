@@ -41,7 +41,7 @@ import numpy as np
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config, load_config
 from hdforce.control_law import JointModuleLaw, ModuleSample
-from hdforce.gains import gains_for
+from hdforce.controller_gains import gains_for
 from hdforce.reference import TaskReference
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -34,7 +34,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from hdforce.control_law import ModuleTelemetry
-from hdforce.nodes import common
+from hdforce import ros_common as common
 from hdforce.nodes.recorder import message_class, run_topics
 
 names = [f"joint{i + 1}" for i in range(int(sys.argv[1]))]
@@ -161,8 +161,8 @@ def main() -> int:
         recorded: dict[str, set[int]] = {t: set() for t in topics}
         from rclpy.serialization import deserialize_message
 
-        from hdforce.nodes.common import CLOCK_TOPIC, time_to_ns
         from hdforce.nodes.recorder import message_class
+        from hdforce.ros_common import CLOCK_TOPIC, time_to_ns
 
         with BagReader(bag) as r:
             for topic, _, data in r.messages():

@@ -43,7 +43,7 @@ def ros_context() -> Iterator[Any]:
     import rclpy
     from rclpy.context import Context
 
-    from hdforce.nodes.common import ensure_local_discovery
+    from hdforce.ros_common import ensure_local_discovery
 
     ensure_local_discovery()
     ctx = Context()

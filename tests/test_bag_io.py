@@ -27,8 +27,8 @@ def project_messages() -> list[tuple[str, str, Any]]:
     from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
     from rosgraph_msgs.msg import Clock
 
+    from hdforce import ros_common as common
     from hdforce.control_law import ModuleTelemetry
-    from hdforce.nodes import common
 
     ns = 1_234_567_891
     clock = Clock()
@@ -142,7 +142,7 @@ def _write_then_die(bag: Path, storage: str, n_flushed: int, n_pending: int) -> 
 import os
 from rclpy.serialization import serialize_message
 from hdforce.bag import BagWriter
-from hdforce.nodes.common import encoder_message
+from hdforce.ros_common import encoder_message
 w = BagWriter({str(bag)!r}, {storage!r}, custom_data={{"run": "x"}}, flush_interval=1e9)
 w.add_topic("/joint1/motor_encoder", "sensor_msgs/msg/JointState")
 for k in range({n_flushed + n_pending}):
@@ -194,7 +194,7 @@ def test_repair_cuts_a_truncated_chunk(tmp_path: Path) -> None:
 def test_repair_of_a_finished_truncated_bag(tmp_path: Path) -> None:
     from rclpy.serialization import serialize_message
 
-    from hdforce.nodes.common import encoder_message
+    from hdforce.ros_common import encoder_message
 
     bag = tmp_path / "bag"
     with BagWriter(bag, "mcap", flush_interval=0.0) as w:

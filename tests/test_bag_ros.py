@@ -39,8 +39,8 @@ def test_recorder_round_trips_every_project_type(ros_context: Any, tmp_path: Pat
     from rclpy.serialization import deserialize_message
 
     from hdforce.bag import typestore
-    from hdforce.nodes.common import CONTROL_QOS
     from hdforce.nodes.recorder import Recorder, message_class
+    from hdforce.ros_common import CONTROL_QOS
 
     msgs = project_messages()
     best_effort = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -119,7 +119,7 @@ def test_sigkilled_recorder_loses_at_most_the_last_second(
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import CONTROL_QOS, encoder_message
+    from hdforce.ros_common import CONTROL_QOS, encoder_message
 
     bag = tmp_path / "bag"
     topic = "/joint1/motor_encoder"
@@ -194,8 +194,8 @@ def test_replay_publishes_at_the_recorded_pace_with_clock(tmp_path: Path) -> Non
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import CONTROL_QOS, encoder_message, time_to_ns
     from hdforce.nodes.replay import replay_bag
+    from hdforce.ros_common import CONTROL_QOS, encoder_message, time_to_ns
 
     bag = tmp_path / "bag"
     n, step_ns, t0 = 200, 2_000_000, 1_700_000_000_000_000_000

@@ -26,14 +26,14 @@ from conftest import make_executor, ros_env, spin_until
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from hdforce_sim.bridge_node import SimBridgeNode
-from hdforce_sim.holding_controller import HoldingController
+from holding_controller import HoldingController
 from rclpy.context import Context
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from hdforce import ros_common as common
 from hdforce.config import Config, load_config
-from hdforce.nodes import common
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_A = ROOT / "config" / "config_a.yaml"

@@ -10,7 +10,7 @@ import pytest
 
 from hdforce.config import load_config
 from hdforce.control_law import JointModuleLaw, LocalNominalModel, ModuleSample
-from hdforce.gains import gains_for
+from hdforce.controller_gains import gains_for
 from hdforce.reference import TaskReference
 
 CONFIG_A = "config/config_a.yaml"
@@ -93,7 +93,7 @@ def test_paper_literal_law_is_a_different_law() -> None:
 
 @pytest.mark.parametrize("path", [CONFIG_A, CONFIG_B])
 def test_free_space_tracking_in_the_lockstep_loop(path: str) -> None:
-    from hdforce_sim.closed_loop import simulate
+    from hdforce.closed_loop import simulate
 
     cfg = load_config(path)
     rec = simulate(cfg, 1.0, constrained=False)

@@ -1,4 +1,4 @@
-"""Gains YAML (hdforce.gains), gains_for, and the ``hdforce gains`` command."""
+"""Gains YAML (hdforce.gains), gains_for (hdforce.controller_gains), ``hdforce gains``."""
 
 from __future__ import annotations
 
@@ -14,8 +14,9 @@ import yaml
 
 from hdforce.cli import main
 from hdforce.config import SynthesisParams, load_config
+from hdforce.controller_gains import gains_for
 from hdforce.errors import GainsError
-from hdforce.gains import Gains, gains_for, load_gains, save_gains, synthesis_fingerprint
+from hdforce.gains import Gains, load_gains, save_gains, synthesis_fingerprint
 from hdforce.lmi import synthesize
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -32,7 +32,8 @@ def _short(path: str, tmp_path: Path) -> Config:
 
 def _run(cfg: Config, duration: float, in_process: bool, tmp_path: Path,
          probe: Any = None) -> dict[str, Any]:
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.controller_gains import gains_for
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
     gains = tmp_path / "gains.yaml"

@@ -38,7 +38,7 @@ class FakeBridge:
         from rclpy.node import Node
         from sensor_msgs.msg import JointState
 
-        from hdforce.nodes import common
+        from hdforce import ros_common as common
 
         self.node = Node("fake_bridge", context=ctx)
         self.joint = joint
@@ -51,13 +51,13 @@ class FakeBridge:
                                       self._on_cmd, common.CONTROL_QOS)
 
     def _on_cmd(self, msg: Any) -> None:
-        from hdforce.nodes import common
+        from hdforce import ros_common as common
 
         self.commands.append((common.stamp_ns(msg), float(msg.effort[0])))
 
     def send(self, ns: int, motor: float, link: float, *, motor_vel: float = 0.0,
              link_vel: float = 0.0, name: str | None = None, only: str = "") -> None:
-        from hdforce.nodes import common
+        from hdforce import ros_common as common
 
         if only != "link":
             m = common.encoder_message(ns, self.joint, motor, motor_vel)

@@ -10,7 +10,7 @@ Usage::
 Exit status: 0 when ``duration`` is reached or on SIGINT/SIGTERM (node destroyed, context shut
 down); 2 on a bad configuration or parameter, printed as one line on stderr (no traceback);
 1 when the physics diverged (one line).
-The discovery range defaults to LOCALHOST (:func:`hdforce.nodes.common.ensure_local_discovery`).
+The discovery range defaults to LOCALHOST (:func:`hdforce.ros_common.ensure_local_discovery`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from hdforce.errors import HdforceError, first_line
-from hdforce.nodes.common import ensure_local_discovery
+from hdforce.ros_common import ensure_local_discovery
 
 
 class _Parser(argparse.ArgumentParser):

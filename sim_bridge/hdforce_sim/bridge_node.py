@@ -4,7 +4,7 @@ The node is thin: message <-> numpy conversion and scheduling only; all physics 
 ``Physics``. It can run in-process (the constructor takes the Config, the mode and an rclpy
 context) or as the console script ``hdforce-sim-bridge`` (:mod:`hdforce_sim.bridge_main`).
 
-Topics (DESIGN §2; names from :mod:`hdforce.nodes.common`)
+Topics (DESIGN §2; names from :mod:`hdforce.ros_common`)
 ----------------------------------------------------------
 Per joint module ``<joint>``:
 
@@ -106,9 +106,9 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from hdforce import ros_common as common
 from hdforce.config import Config, load_config
 from hdforce.errors import ConfigError, SimulationError
-from hdforce.nodes import common
 from hdforce_sim.physics import Physics
 
 MODES = ("lockstep", "realtime")

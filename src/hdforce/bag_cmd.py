@@ -44,7 +44,7 @@ class _Ros:
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
 
-        from hdforce.nodes.common import ensure_local_discovery
+        from hdforce.ros_common import ensure_local_discovery
 
         ensure_local_discovery()
         self.stopped = False
@@ -232,10 +232,10 @@ class _ReplayCommand:
 def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | None = None,
                     config_path: str | None = None) -> dict[str, Any]:
     """``metrics.json`` and the figures of a run, from its bag alone; the metrics."""
+    from hdforce import ros_common as common
     from hdforce.bag import BagReader
     from hdforce.config import load_config, parse_config, read_yaml
     from hdforce.evaluation import compute_metrics, plot_run
-    from hdforce.nodes import common
     from hdforce.nodes.run_monitor import (
         KEY_BASELINE_PATH,
         KEY_CONFIG_PATH,

@@ -262,7 +262,6 @@ class JointModuleLaw:
         self._Bd_l: list[list[float]] = self._Bd.tolist()
         # State, allocated once.
         self.x_c = np.zeros(self.nc)
-        self._x = np.zeros(3)
         self.e_int = 0.0
         self.z_tau = 0.0
         self.last_motor_torque = 0.0
@@ -271,7 +270,7 @@ class JointModuleLaw:
 
     # ------------------------------------------------------------------------------------
 
-    def reset(self, sample: ModuleSample | None = None) -> None:
+    def reset(self) -> None:
         """Clear every state: controller, integrals, RBF weights, estimator."""
         self.x_c[:] = 0.0
         self.e_int = 0.0
@@ -388,9 +387,6 @@ class JointModuleLaw:
             for j in range(self.nc):
                 acc += Ar[j] * x_c[j]
             xc_new[r] = acc
-        self._x[0] = e_int
-        self._x[1] = e
-        self._x[2] = e_dot
         self.e_int = e_int + e * dt
         if self.force_control and not saturated:
             self.z_tau += self.k_tau * e_tau * dt

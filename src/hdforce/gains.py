@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,6 @@ from hdforce.errors import GainsError
 
 Array = NDArray[np.float64]
 
-_log = logging.getLogger(__name__)
 
 #: Version of the gains-file layout written by :func:`save_gains`.
 FORMAT_VERSION = 1
@@ -261,39 +259,3 @@ def load_gains(path: str | Path, config: Config | None = None) -> Gains:
                 f"controller.synthesis of {config.path} ({want}); regenerate with "
                 f"hdforce gains --config {config.path} --out {file}")
     return gains
-
-
-def gains_for(config: Config) -> Gains:
-    """Gains matching ``config``: load ``controller.gains_file`` when set and fresh, else
-    synthesize.
-
-    A relative ``gains_file`` is resolved against the configuration file's directory. A set
-    gains file that is missing or stale (its fingerprint does not match
-    ``controller.synthesis``) is not used: the gains are synthesized afresh and a warning is
-    logged (logger ``hdforce.gains``), so that a node always runs with gains that match its
-    configuration. A file that exists but is malformed is an error.
-
-    Raises
-    ------
-    GainsError
-        The gains file exists but is malformed.
-    SynthesisError
-        The synthesis fails.
-    """
-    from hdforce.lmi import synthesize  # local import: lmi imports this module
-
-    gf = config.controller.gains_file
-    if gf is not None:
-        path = Path(gf)
-        if not path.is_absolute():
-            path = Path(config.path).resolve().parent / path
-        if not path.exists():
-            _log.warning("%s: gains file not found; synthesizing gains", path)
-        else:
-            g = load_gains(path)
-            if g.fingerprint == synthesis_fingerprint(config.controller.synthesis):
-                return g
-            _log.warning("%s: stale gains (controller.synthesis changed); synthesizing gains "
-                         "(regenerate with hdforce gains --config %s --out %s)",
-                         path, config.path, path)
-    return synthesize(config.controller.synthesis)

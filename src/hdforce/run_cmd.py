@@ -54,8 +54,9 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                 bag: bool = True, storage: str = "mcap", progress: bool = True,
                 log: Any = print) -> dict[str, Any]:
     """Run the task once and write metrics, figures and the bag into ``out``; the metrics."""
+    from hdforce.controller_gains import gains_for
     from hdforce.evaluation import compute_metrics, plot_run
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
     out.mkdir(parents=True, exist_ok=True)
@@ -144,7 +145,8 @@ class _CalibrateCommand:
         p.add_argument("--in-process", action="store_true")
 
     def run(self, args: argparse.Namespace) -> int:
-        from hdforce.gains import gains_for, save_gains
+        from hdforce.controller_gains import gains_for
+        from hdforce.gains import save_gains
         from hdforce.nodes.graph import cache_dir, ensure_baseline
 
         _check_duration(args.duration)

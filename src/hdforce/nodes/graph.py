@@ -29,10 +29,9 @@ import numpy as np
 
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
-from hdforce.control_law import ModuleTelemetry
 from hdforce.errors import HdforceError
 from hdforce.evaluation import RunRecord
-from hdforce.nodes.common import NS_PER_S, ensure_local_discovery
+from hdforce.ros_common import NS_PER_S, ensure_local_discovery
 
 
 class RunError(HdforceError):
@@ -246,8 +245,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                      *_module_args(opts, j)], env=env, stdout=out, stderr=subprocess.STDOUT)))
             # The modules' command and telemetry writers must be known to the monitor before
             # the first sample, or the bag misses the first answers.
-            from hdforce.nodes.common import effort_command_topic
             from hdforce.nodes.joint_module import telemetry_topic
+            from hdforce.ros_common import effort_command_topic
 
             wanted = [t for j in names for t in (effort_command_topic(j), telemetry_topic(j))]
             deadline = time.monotonic() + opts.startup_timeout
@@ -424,5 +423,3 @@ def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None 
     os.replace(tmp, path)
     return path
 
-
-TELEMETRY_FIELDS = ModuleTelemetry.field_names()

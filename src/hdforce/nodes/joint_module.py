@@ -40,9 +40,10 @@ from sensor_msgs.msg import JointState
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config, load_config
 from hdforce.control_law import JointModuleLaw, ModuleCommand, ModuleSample, ModuleTelemetry
+from hdforce.controller_gains import gains_for
 from hdforce.errors import HdforceError
-from hdforce.gains import gains_for, load_gains
-from hdforce.nodes.common import (
+from hdforce.gains import load_gains
+from hdforce.ros_common import (
     CONTROL_QOS,
     NS_PER_S,
     QUIET_PUBLISHER,

@@ -26,8 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from hdforce.errors import first_line
-    from hdforce.nodes.common import ensure_local_discovery
     from hdforce.nodes.joint_module import JointModuleNode
+    from hdforce.ros_common import ensure_local_discovery
 
     args_in = sys.argv[1:] if argv is None else argv
     ros_args: list[str] = []

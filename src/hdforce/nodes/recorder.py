@@ -36,9 +36,9 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 
+from hdforce import ros_common as common
 from hdforce.bag import DEFAULT_FLUSH_INTERVAL, BagWriter, default_qos, known_type
 from hdforce.errors import BagError
-from hdforce.nodes import common
 
 #: Topics never recorded unless named.
 IGNORED_TOPICS: frozenset[str] = frozenset({"/rosout", "/parameter_events"})

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hdforce import ros_common as common
 from hdforce.bag import BagReader, decode_blob
 from hdforce.errors import BagError
-from hdforce.nodes import common
 from hdforce.nodes.recorder import message_class, rosbags_to_qos
 
 

@@ -25,10 +25,10 @@ from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from hdforce import ros_common as common
 from hdforce.bag import encode_blob
 from hdforce.control_law import ModuleTelemetry
 from hdforce.evaluation import RunRecord
-from hdforce.nodes import common
 from hdforce.nodes.recorder import Recorder
 from hdforce.nodes.recorder import run_topics as _run_topic_names
 

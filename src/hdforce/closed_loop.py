@@ -12,13 +12,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from hdforce_sim.physics import Physics
 
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
 from hdforce.control_law import JointModuleLaw, ModuleSample, ModuleTelemetry
+from hdforce.controller_gains import gains_for
 from hdforce.evaluation import RunRecord
-from hdforce.gains import Gains, gains_for
-from hdforce_sim.physics import Physics
+from hdforce.gains import Gains
 
 
 def simulate(config: Config, duration: float, *, constrained: bool = True,
@@ -36,7 +37,7 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
     baseline : FreeSpaceBaseline, optional
         τ_free for the constrained run; without it force control is off.
     gains : Gains, optional
-        Default: :func:`hdforce.gains.gains_for`.
+        Default: :func:`hdforce.controller_gains.gains_for`.
     """
     g = gains if gains is not None else gains_for(config)
     names = config.joint_names
@@ -80,9 +81,3 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
     return RunRecord(names=names, time=t, link_angle=q, joint_torque=tau, constraint_force=f,
                      tau_hat=tau_hat, motor_torque=motor, telemetry=tele,
                      telemetry_fields=fields)
-
-
-def baseline_from(config: Config, record: RunRecord) -> FreeSpaceBaseline:
-    """The free-space baseline τ_free from a free-space record (the modules' own τ̂)."""
-    return FreeSpaceBaseline.from_samples(record.time, record.tau_hat, list(config.joint_names),
-                                          config.fingerprint())

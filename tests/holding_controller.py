@@ -28,10 +28,10 @@ from rclpy.context import Context
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
+from hdforce import ros_common as common
 from hdforce.config import Config
 from hdforce.dynamics import ChainDynamics
 from hdforce.harmonic_drive import Compliance
-from hdforce.nodes import common
 
 #: Default link-side equivalent stiffness Kp N² (N·m/rad) and damping ratio.
 LINK_STIFFNESS = 3000.0
