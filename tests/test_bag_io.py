@@ -17,7 +17,8 @@ from typing import Any
 import pytest
 from conftest import ros_env
 
-from hdforce.bag import BagReader, BagWriter, repair_bag
+from hdforce.bag import BagReader, BagWriter
+from hdforce.bag_repair import repair_bag
 from hdforce.errors import BagError
 
 
@@ -262,3 +263,54 @@ def test_bad_input_is_one_line_and_non_zero(tmp_path: Path) -> None:
     with pytest.raises(BagError, match="unknown to the ROS 2 Jazzy typestore"):
         BagWriter(tmp_path / "w", "mcap").add_topic("/foo", "foo_msgs/msg/Bar")
     assert os.path.isdir(tmp_path / "w")
+
+
+# ---------------------------------------------------------------------------------------------
+# The flush adapter over rosbags' private writer state (hdforce.rosbags_flush)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_flush_reaches_the_disk_with_the_pinned_rosbags(tmp_path: Path, storage: str) -> None:
+    """Fails when the pinned rosbags changes the internals the flush uses: BagWriter checks
+    them at open (BagError naming the attribute), and what a flush wrote is read back here,
+    while the bag is still open, by readers that share no code with rosbags."""
+    import sqlite3
+
+    from hdforce import rosbags_flush
+
+    bag = tmp_path / "bag"
+    w = BagWriter(bag, storage, flush_interval=1e9)
+    w.add_topic("/x", "std_msgs/msg/String")
+    payloads = [b"\x00\x01\x00\x00" + bytes([k]) * 8 for k in range(5)]
+    for k, data in enumerate(payloads):
+        w.write("/x", data, 1_000 + k)
+    w.flush()
+    if storage == "mcap":
+        import io
+
+        from mcap.exceptions import EndOfFile
+        from mcap.records import Message
+        from mcap.stream_reader import StreamReader
+
+        raw = (bag / "bag.mcap").read_bytes()        # no summary or footer yet: a stream
+        seen = []
+        try:
+            for rec in StreamReader(io.BytesIO(raw)).records:
+                if isinstance(rec, Message):
+                    seen.append(rec.data)
+        except EndOfFile:
+            pass
+        assert seen == payloads
+    else:
+        conn = sqlite3.connect(bag / "bag.db3")
+        try:
+            rows = conn.execute("SELECT timestamp, data FROM messages ORDER BY id").fetchall()
+        finally:
+            conn.close()
+        assert rows == [(1_000 + k, d) for k, d in enumerate(payloads)]
+    w.close()
+    with BagReader(bag) as r:
+        assert r.message_count == len(payloads)
+    # the check itself names what is missing, in one line
+    with pytest.raises(BagError, match=r"has no Writer\.storage \(" + storage):
+        rosbags_flush.check_internals(object(), storage, "somewhere")

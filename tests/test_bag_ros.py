@@ -30,7 +30,8 @@ import pytest
 from conftest import make_executor, ros_env, spin_until
 from test_bag_io import _same_fields, project_messages
 
-from hdforce.bag import BagReader, BagWriter, repair_bag
+from hdforce.bag import BagReader, BagWriter
+from hdforce.bag_repair import repair_bag
 
 
 def test_recorder_round_trips_every_project_type(ros_context: Any, tmp_path: Path) -> None:

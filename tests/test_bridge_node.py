@@ -367,8 +367,11 @@ class DropoutController(HoldingController):
 def test_module_missing_from_the_start_is_braked_and_the_run_goes_on() -> None:
     cfg = load_config(CONFIG_A)
     t0 = time.monotonic()
+    # The command timeout is on the wall clock (the bridge has no injectable clock): 2 s keeps
+    # a descheduled joint1 holder on a loaded 2-core box from being braked too; joint2 never
+    # answers, so it times out whatever the value.
     res = run_bridge(cfg, holders(cfg, ["joint1"]), duration=0.1, startup_timeout=0.3,
-                     command_timeout=0.2, wall_timeout=30.0)
+                     command_timeout=2.0, wall_timeout=30.0)
     assert time.monotonic() - t0 < 30.0
     c = res.bridge_counters
     assert res.finished and c["steps"] == 100

@@ -17,10 +17,7 @@ Crash safety
     data, marked ``hdforce.recording: open``); ``close`` replaces it with rosbags' final one.
 
 Repair
-    :func:`repair_bag` salvages every complete record of the storage file (a truncated last
-    record or chunk is cut off; the messages of a partly written uncompressed chunk are kept up
-    to the last complete one), and rewrites a proper bag with rosbags' writer: index, summary,
-    footer and ``metadata.yaml``. The damaged original is kept as ``<BAG>.damaged``.
+    :mod:`hdforce.bag_repair` turns what a killed recorder left into a proper bag.
 
 Errors
     Every failure is a :class:`hdforce.errors.BagError` with a one-line message naming the bag.
@@ -31,7 +28,6 @@ from __future__ import annotations
 import base64
 import contextlib
 import os
-import shutil
 import sqlite3
 import struct
 import time
@@ -42,6 +38,7 @@ from io import StringIO
 from pathlib import Path
 from typing import Any
 
+from hdforce import rosbags_flush
 from hdforce.errors import BagError
 
 #: Storage plugins a bag can use.
@@ -53,7 +50,7 @@ RECORDING_KEY = "hdforce.recording"
 #: Default time between two flushes of a :class:`BagWriter` (s).
 DEFAULT_FLUSH_INTERVAL = 0.25
 
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 _typestore: Any = None
 
@@ -158,6 +155,7 @@ class BagWriter:
             self._writer.open()
         except (WriterError, OSError) as exc:
             raise BagError(f"{self.path}: cannot create bag: {exc}") from None
+        rosbags_flush.check_internals(self._writer, storage, str(self.path))
         self._last_flush = time.monotonic()
         self._dirty = False
         self._closed = False
@@ -199,8 +197,10 @@ class BagWriter:
             if not self._closed:
                 self._write_provisional()
 
-    def _add_raw(self, topic: str, msgtype: str, qos: Sequence[Any], msgdef: str,
+    def add_raw_topic(self, topic: str, msgtype: str, qos: Sequence[Any], msgdef: str,
                  rihs01: str) -> None:
+        """Register ``topic`` with its message definition and type hash as found in a bag
+        (for types the typestore may not know; used by :func:`hdforce.bag_repair.repair_bag`)."""
         conn = self._writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01,
                                            offered_qos_profiles=list(qos))
         self.topics[topic] = _Topic(topic, msgtype, list(qos), conn)
@@ -215,12 +215,9 @@ class BagWriter:
         if self.storage == "sqlite3":
             # Batched: one executemany per flush instead of one INSERT per message (what
             # rosbags' Writer.write does, with its counters and time range kept the same).
-            w = self._writer
             cid = t.connection.id
             self._pending.append((cid, timestamp_ns, bytes(data)))
-            w.counts[cid] += 1
-            w.min_timestamp = min(timestamp_ns, w.min_timestamp)
-            w.max_timestamp = max(timestamp_ns, w.max_timestamp)
+            rosbags_flush.record_sqlite(self._writer, cid, timestamp_ns)
         else:
             self._writer.write(t.connection, timestamp_ns, data)
         t.count += 1
@@ -242,24 +239,11 @@ class BagWriter:
         self._last_flush = time.monotonic()
         if self._closed or not self._dirty:
             return
-        storage: Any = self._writer.storage
         if self.storage == "mcap":
-            if storage.chunk.msgs:
-                storage.close_chunk()
-            elif storage.chunk.bio.tell():
-                # Only schema and channel records pending: write them outside a chunk (valid
-                # mcap), so that a bag killed before its first message still names its topics.
-                storage.bio.write(storage.chunk.bio.getvalue())
-                storage.chunk.bio.seek(0)
-                storage.chunk.bio.truncate()
-            storage.bio.flush()
+            rosbags_flush.flush_mcap(self._writer)
         else:
-            if self._pending:
-                storage.cursor.executemany(
-                    "INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
-                    self._pending)
-                self._pending = []
-            storage.conn.commit()
+            rosbags_flush.flush_sqlite(self._writer, self._pending)
+            self._pending = []
         self._dirty = False
 
     # -- metadata
@@ -343,14 +327,14 @@ class TopicInfo:
     qos: list[Any] = field(default_factory=list)
 
 
-def _check_dir(path: Path) -> None:
+def check_bag_dir(path: Path) -> None:
     if not path.exists():
         raise BagError(f"{path}: no such bag")
     if not path.is_dir():
         raise BagError(f"{path}: not a rosbag2 bag (a bag is a directory with metadata.yaml)")
 
 
-def _storage_files(path: Path) -> list[Path]:
+def storage_files(path: Path) -> list[Path]:
     return sorted([*path.glob("*.mcap"), *path.glob("*.db3")])
 
 
@@ -366,17 +350,17 @@ class BagReader:
         from rosbags.rosbag2.errors import ReaderError
 
         self.path = Path(path)
-        _check_dir(self.path)
+        check_bag_dir(self.path)
         meta = self.path / "metadata.yaml"
         if not meta.exists():
             hint = (f"; if its recorder was killed, `hdforce bag repair {self.path}` "
-                    f"recovers it") if _storage_files(self.path) else ""
+                    f"recovers it") if storage_files(self.path) else ""
             raise BagError(f"{self.path}: not a rosbag2 bag: no metadata.yaml{hint}")
         try:
             self._reader = Reader(self.path)
             self._reader.open()
         except ReaderError as exc:
-            custom = _read_custom_data(meta)
+            custom = read_custom_data(meta)
             if custom.get(RECORDING_KEY) == "open":
                 raise BagError(f"{self.path}: the recording was not closed (recorder killed?); "
                                f"`hdforce bag repair {self.path}` recovers it") from None
@@ -384,12 +368,12 @@ class BagReader:
         except Exception as exc:  # rosbags raises plain errors for some malformed files
             raise BagError(f"{self.path}: unreadable bag: {type(exc).__name__}: "
                            f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
-        self.custom_data: dict[str, str] = _read_custom_data(meta)
+        self.custom_data: dict[str, str] = read_custom_data(meta)
         if self.custom_data.get(RECORDING_KEY) == "open":
             self._reader.close()
             raise BagError(f"{self.path}: the recording was not closed (recorder killed?); "
                            f"`hdforce bag repair {self.path}` recovers it")
-        files = _storage_files(self.path)
+        files = storage_files(self.path)
         self.storage = "sqlite3" if files and files[0].suffix == ".db3" else "mcap"
         counts: dict[str, int] = {}
         types: dict[str, str] = {}
@@ -456,7 +440,7 @@ class BagReader:
         self.close()
 
 
-def _read_custom_data(meta: Path) -> dict[str, str]:
+def read_custom_data(meta: Path) -> dict[str, str]:
     from ruamel.yaml import YAML
 
     try:
@@ -467,7 +451,7 @@ def _read_custom_data(meta: Path) -> dict[str, str]:
         return {}
 
 
-def _read_topic_metadata(meta: Path) -> dict[str, dict[str, Any]]:
+def read_topic_metadata(meta: Path) -> dict[str, dict[str, Any]]:
     from ruamel.yaml import YAML
 
     try:
@@ -476,274 +460,3 @@ def _read_topic_metadata(meta: Path) -> dict[str, dict[str, Any]]:
         return {t["topic_metadata"]["name"]: dict(t["topic_metadata"]) for t in topics}
     except Exception:
         return {}
-
-
-# ---------------------------------------------------------------------------------------------
-# Salvage and repair
-
-
-@dataclass
-class _Salvaged:
-    #: topic -> (msgtype, qos list, msgdef text or None, rihs01 or None)
-    topics: dict[str, tuple[str, list[Any], str | None, str | None]]
-    messages: list[tuple[str, int, bytes]]
-    note: str = ""
-
-
-def _u16(b: bytes, o: int) -> int:
-    return int.from_bytes(b[o:o + 2], "little")
-
-
-def _u32(b: bytes, o: int) -> int:
-    return int.from_bytes(b[o:o + 4], "little")
-
-
-def _u64(b: bytes, o: int) -> int:
-    return int.from_bytes(b[o:o + 8], "little")
-
-
-def _string(b: bytes, o: int) -> tuple[str, int]:
-    n = _u32(b, o)
-    if o + 4 + n > len(b):
-        raise IndexError("string past the end of its record")
-    return b[o + 4:o + 4 + n].decode("utf8"), o + 4 + n
-
-
-def _salvage_mcap(file: Path) -> _Salvaged:
-    from rosbags.rosbag2.metadata import parse_qos
-
-    data = file.read_bytes()
-    if not data.startswith(_MCAP_MAGIC):
-        raise BagError(f"{file}: not an mcap file (bad magic)")
-    schemas: dict[int, tuple[str, str]] = {}
-    channels: dict[int, tuple[str, str, list[Any]]] = {}
-    messages: list[tuple[int, int, bytes]] = []
-    note = ""
-
-    def records(buf: bytes, pos: int, end: int, top: bool) -> tuple[int, bool]:
-        """Parse records of buf[pos:end]; (position reached, stopped at a data end)."""
-        nonlocal note
-        while pos + 9 <= end:
-            op = buf[pos]
-            length = _u64(buf, pos + 1)
-            body = pos + 9
-            stop = body + length
-            if stop > end:
-                if top and op == 0x06:
-                    _chunk(buf, body, end, partial=True)
-                note = f"cut a truncated record (op 0x{op:02x}) at byte {pos}"
-                return pos, False
-            if op == 0x03:
-                sid = _u16(buf, body)
-                name, o = _string(buf, body + 2)
-                _enc, o = _string(buf, o)
-                n = _u32(buf, o)
-                schemas[sid] = (name, buf[o + 4:o + 4 + n].decode("utf8"))
-            elif op == 0x04:
-                cid = _u16(buf, body)
-                sid = _u16(buf, body + 2)
-                topic, o = _string(buf, body + 4)
-                _enc, o = _string(buf, o)
-                map_end = o + 4 + _u32(buf, o)
-                o += 4
-                qos: list[Any] = []
-                while o < min(map_end, stop):
-                    key, o = _string(buf, o)
-                    value, o = _string(buf, o)
-                    if key == "offered_qos_profiles":
-                        try:
-                            qos = parse_qos(value)
-                        except Exception:
-                            qos = []
-                msgtype = schemas.get(sid, ("", ""))[0]
-                channels[cid] = (topic, msgtype, qos)
-            elif op == 0x05:
-                cid = _u16(buf, body)
-                log_time = _u64(buf, body + 6)
-                messages.append((cid, log_time, bytes(buf[body + 22:stop])))
-            elif op == 0x06 and top:
-                _chunk(buf, body, stop, partial=False)
-            elif op in (0x0F, 0x02) and top:
-                return stop, True
-            pos = stop
-        if pos != end and top:
-            note = f"cut a truncated record header at byte {pos}"
-        return pos, False
-
-    def _chunk(buf: bytes, body: int, end: int, partial: bool) -> None:
-        nonlocal note
-        if body + 32 > end:
-            return
-        crc = _u32(buf, body + 24)
-        try:
-            compression, o = _string(buf, body + 28)
-        except (IndexError, UnicodeDecodeError):
-            return
-        if o + 8 > end:
-            return
-        size = _u64(buf, o)
-        o += 8
-        payload = buf[o:min(o + size, end)]
-        if compression == "":
-            if not partial and crc and zlib.crc32(payload) != crc:
-                note = "a chunk failed its CRC; its messages were dropped"
-                return
-            inner = bytes(payload)
-        elif partial:
-            return
-        else:
-            from rosbags.rosbag2.storage_mcap import decompress
-
-            try:
-                inner = decompress(bytes(payload), compression, _u64(buf, body + 16), crc)
-            except Exception:
-                note = "a compressed chunk could not be decompressed; its messages were dropped"
-                return
-        records(inner, 0, len(inner), top=False)
-
-    try:
-        records(data, len(_MCAP_MAGIC), len(data), top=True)
-    except (IndexError, UnicodeDecodeError) as exc:
-        raise BagError(f"{file}: malformed mcap record: {exc}") from None
-    topics: dict[str, tuple[str, list[Any], str | None, str | None]] = {}
-    names: dict[int, str] = {}
-    msgdefs = {name: text for name, text in schemas.values()}
-    for cid, (topic, msgtype, qos) in channels.items():
-        names[cid] = topic
-        topics.setdefault(topic, (msgtype, qos, msgdefs.get(msgtype), None))
-    out = [(names[cid], ts, d) for cid, ts, d in messages if cid in names]
-    return _Salvaged(topics, out, note)
-
-
-def _salvage_sqlite(file: Path) -> _Salvaged:
-    from rosbags.rosbag2.metadata import parse_qos
-
-    try:
-        conn = sqlite3.connect(f"file:{file}", uri=True)
-        try:
-            defs = {row[0]: (row[1], row[2]) for row in conn.execute(
-                "SELECT topic_type, encoded_message_definition, type_description_hash "
-                "FROM message_definitions")}
-            topics: dict[str, tuple[str, list[Any], str | None, str | None]] = {}
-            names: dict[int, str] = {}
-            for tid, name, msgtype, qos_text, rihs in conn.execute(
-                    "SELECT id, name, type, offered_qos_profiles, type_description_hash "
-                    "FROM topics"):
-                try:
-                    qos = parse_qos(qos_text)
-                except Exception:
-                    qos = []
-                msgdef = defs.get(msgtype, (None, None))[0]
-                topics[name] = (msgtype, qos, msgdef, rihs or None)
-                names[tid] = name
-            messages = [(names[tid], int(ts), bytes(d)) for tid, ts, d in conn.execute(
-                "SELECT topic_id, timestamp, data FROM messages ORDER BY id") if tid in names]
-        finally:
-            conn.close()
-    except sqlite3.DatabaseError as exc:
-        raise BagError(f"{file}: not a readable rosbag2 sqlite3 database: {exc}") from None
-    return _Salvaged(topics, messages)
-
-
-@dataclass(frozen=True)
-class RepairReport:
-    """What :func:`repair_bag` did."""
-
-    path: Path
-    damaged: Path | None
-    messages: int
-    topics: int
-    note: str
-    repaired: bool
-
-
-def bag_is_sound(path: Path) -> bool:
-    """Whether rosbags opens the bag and reads every message (and it is not provisional)."""
-    try:
-        with BagReader(path) as r:
-            for _ in r.messages():
-                pass
-    except BagError:
-        return False
-    return True
-
-
-def repair_bag(path: Path | str, *, force: bool = False) -> RepairReport:
-    """Turn what a killed recorder left in ``path`` into a bag rosbags opens.
-
-    The damaged original is moved to ``<path>.damaged`` (which must not exist). A bag that is
-    already sound is left alone unless ``force``.
-
-    Raises
-    ------
-    BagError
-        Missing directory, no storage file, a foreign file, or a type unknown to the typestore.
-    """
-    from rosbags.rosbag2.errors import WriterError
-
-    path = Path(path)
-    _check_dir(path)
-    if not force and bag_is_sound(path):
-        with BagReader(path) as r:
-            count, ntopics = r.message_count, len(r.topics)
-        return RepairReport(path, None, count, ntopics, "the bag is sound; nothing to repair",
-                            False)
-    meta = path / "metadata.yaml"
-    custom = _read_custom_data(meta) if meta.exists() else {}
-    meta_topics = _read_topic_metadata(meta) if meta.exists() else {}
-    files = _storage_files(path)
-    if not files:
-        raise BagError(f"{path}: no .mcap or .db3 storage file in the bag directory")
-    if len(files) > 1:
-        raise BagError(f"{path}: several storage files ({', '.join(f.name for f in files)}); "
-                       f"repair handles single-file bags")
-    file = files[0]
-    storage = "mcap" if file.suffix == ".mcap" else "sqlite3"
-    salvaged = _salvage_mcap(file) if storage == "mcap" else _salvage_sqlite(file)
-    damaged = path.with_name(path.name + ".damaged")
-    if damaged.exists():
-        raise BagError(f"{damaged}: exists already (an earlier repair?); move it away first")
-    # Written under a temporary parent with the bag's own name (rosbags names its file after
-    # the directory), then moved into place.
-    tmp_parent = path.with_name(f".{path.name}.repair-{os.getpid()}")
-    if tmp_parent.exists():
-        shutil.rmtree(tmp_parent)
-    tmp_parent.mkdir()
-    tmp = tmp_parent / path.name
-    store = typestore()
-    try:
-        writer = BagWriter(tmp, storage, flush_interval=1e9)
-        for topic, (msgtype, qos, msgdef, rihs) in salvaged.topics.items():
-            if not msgtype:
-                raise BagError(f"{file}: topic {topic} has no message type")
-            known = known_type(msgtype)
-            if rihs is None:
-                rihs = meta_topics.get(topic, {}).get("type_description_hash") or None
-            if rihs is None and known:
-                rihs = store.hash_rihs01(msgtype)
-            if msgdef is None and known:
-                msgdef = store.generate_msgdef(msgtype, ros_version=2)[0]
-            if msgdef is None or rihs is None:
-                raise BagError(f"{file}: topic {topic}: type {msgtype!r} is unknown to the "
-                               f"ROS 2 Jazzy typestore and the bag lacks its definition")
-            writer._add_raw(topic, msgtype, qos, msgdef, rihs)
-        for topic, ts, data in salvaged.messages:
-            writer.write(topic, data, ts)
-        custom.pop(RECORDING_KEY, None)
-        for k, v in custom.items():
-            writer.set_custom_data(k, v)
-        note = salvaged.note or "storage file complete up to its last record"
-        writer.set_custom_data("hdforce.repaired",
-                               f"{len(salvaged.messages)} messages salvaged; {note}")
-        writer.close()
-    except (WriterError, OSError) as exc:
-        shutil.rmtree(tmp_parent, ignore_errors=True)
-        raise BagError(f"{path}: repair failed: {exc}") from None
-    except BaseException:
-        shutil.rmtree(tmp_parent, ignore_errors=True)
-        raise
-    os.replace(path, damaged)
-    os.replace(tmp, path)
-    tmp_parent.rmdir()
-    return RepairReport(path, damaged, len(salvaged.messages), len(salvaged.topics),
-                        salvaged.note, True)

@@ -341,7 +341,8 @@ class _BagCommand:
         i.add_argument("bag", metavar="BAG")
 
     def run(self, args: argparse.Namespace) -> int:
-        from hdforce.bag import BagReader, repair_bag
+        from hdforce.bag import BagReader
+        from hdforce.bag_repair import repair_bag
 
         if args.bag_command == "repair":
             rep = repair_bag(Path(args.bag), force=args.force)
