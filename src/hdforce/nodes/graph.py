@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
@@ -114,35 +115,23 @@ def child_env() -> dict[str, str]:
 
 
 class _Progress:
+    """Simulated seconds of the run as a tqdm bar on stderr (refreshed every 0.1 s on a
+    terminal, every 5 s in a log)."""
+
     def __init__(self, total: float, enabled: bool) -> None:
-        self.total = total
-        self.enabled = enabled and total > 0
-        self.tty = sys.stderr.isatty()
-        self.last = -1.0
-        self.last_wall = 0.0
+        self.bar: tqdm[Any] | None = None
+        if enabled and total > 0:
+            self.bar = tqdm(total=total, unit="s", file=sys.stderr,
+                            mininterval=0.1 if sys.stderr.isatty() else 5.0,
+                            bar_format="{l_bar}{bar}| {n:.2f}/{total:g} s [{elapsed}<{remaining}]")
 
     def update(self, t: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if self.tty:
-            if now - self.last_wall < 0.1:
-                return
-            frac = min(1.0, max(0.0, t / self.total))
-            bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
-            sys.stderr.write(f"\r[{bar}] {t:6.2f}/{self.total:g} s")
-            sys.stderr.flush()
-        elif now - self.last_wall >= 5.0:
-            sys.stderr.write(f"  ... {t:6.2f}/{self.total:g} s simulated\n")
-            sys.stderr.flush()
-        else:
-            return
-        self.last_wall = now
+        if self.bar is not None:
+            self.bar.update(min(t, self.bar.total) - self.bar.n)
 
     def done(self) -> None:
-        if self.enabled and self.tty:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _module_args(opts: RunOptions, joint: str) -> list[str]:
