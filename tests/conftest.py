@@ -5,11 +5,11 @@ Before anything imports rclpy, this sets
 * ``ROS_DOMAIN_ID`` to a test-unique value derived from the pid (1..200), unless
   ``HDFORCE_TEST_DOMAIN_ID`` is set (then that value is used), so that concurrent test runs on
   the machine never see each other's topics;
-* ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value (DESIGN §4).
+* ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value (docs/design.md §4).
 
 Subprocesses started by tests inherit both through :func:`ros_env`.
 
-Executors: DESIGN §4 found ``EventsExecutor.spin()`` broken and ``MultiThreadedExecutor``
+Executors: docs/design.md §4 found ``EventsExecutor.spin()`` broken and ``MultiThreadedExecutor``
 stalling in this build, so the helpers spin a ``SingleThreadedExecutor`` with ``spin_once``.
 """
 

@@ -4,7 +4,7 @@ The node is thin: message <-> numpy conversion and scheduling only; all physics 
 ``Physics``. It can run in-process (the constructor takes the Config, the mode and an rclpy
 context) or as the console script ``hdforce-sim-bridge`` (:mod:`hdforce_sim.bridge_main`).
 
-Topics (DESIGN §2; names from :mod:`hdforce.ros_common`)
+Topics (docs/design.md §2; names from :mod:`hdforce.ros_common`)
 ----------------------------------------------------------
 Per joint module ``<joint>``:
 

@@ -8,7 +8,7 @@ Layout (planar, x-y plane, every hinge axis z, gravity ``config.plant.gravity``)
   ``theta_m_i`` relative to the rotor's stator) with ``rotor_inertia`` about z and ``rotor_mass``
   on its axis.
 * ``serial`` module: the rotor's stator is the previous link (world for module 0), at the joint.
-  ``base`` module (DESIGN §5): the rotor sits on the world at the origin and its harmonic drive
+  ``base`` module (docs/design.md §5): the rotor sits on the world at the origin, its gear
   drives the absolute angle of its link (parallelogram or belt). In both cases the module angle
   is ``q = T r`` (:class:`hdforce.kinematics.PlanarChain`) and the deflection is
   ``theta_m / N - q``; the spring itself is applied by the passive callback
@@ -50,7 +50,7 @@ IntArray = NDArray[np.int64]
 SLIDER_MASS = 1e-3
 #: Inertia (kg·m²) of the slider body about its center of mass.
 SLIDER_INERTIA = 1e-8
-#: Equality impedance (docs/design.md, "The simulated robot").
+#: Equality impedance (docs/design.md §5).
 SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
 #: Brake natural frequency times physics_dt (RK4 is accurate well below 1).
 BRAKE_OMEGA_DT = 0.5

@@ -1,6 +1,6 @@
 """The free-space baseline τ_free(t) of eq. 15, as data.
 
-Eq. 15 (corrected, DESIGN §6): the constraint torque that module i feels is
+Eq. 15 (corrected, docs/design.md §6): the constraint torque that module i feels is
 ``tau_c_i = tau_free_i(t) - tau_hat_i(t)``, where ``tau_hat_i`` is the joint torque estimated
 (eq. 14) in the constrained run and ``tau_free_i`` the one estimated in a free-space run of the
 same motion. :class:`FreeSpaceBaseline` holds that free-space table: one sample time axis and

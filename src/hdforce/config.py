@@ -11,7 +11,7 @@ Conventions (all SI units):
 * The arm moves in a vertical plane with axes x (right) and y (up); every hinge axis is z.
 * A module's *link-side angle* ``q_i`` (rad) is what its link-side encoder reads. For a
   ``serial`` module it is the angle of its link relative to the previous link; for a ``base``
-  module (base-mounted drive through a parallelogram or belt, DESIGN section 5) it is the
+  module (base-mounted drive through a parallelogram or belt, docs/design.md §5) it is the
   absolute angle of its link from the x axis.
 * A module's *motor-side angle* ``theta_m`` (rad) is the rotor angle before the gear. The
   harmonic-drive deflection (link side) is ``theta_m / gear_ratio - q_i`` (eq. 5 with the sign
@@ -313,7 +313,7 @@ class ModuleParams:
         The module's name; its topics live under ``/<name>/``.
     mounting : {"serial", "base"}
         ``serial``: the link-side angle is relative to the previous link; ``base``: the module
-        sits on the base and drives the absolute angle of its link (DESIGN section 5).
+        sits on the base and drives the absolute angle of its link (docs/design.md §5).
     gear_ratio : float
         Harmonic-drive reduction ratio (eq. 4's gamma_i), > 1.
     harmonic_drive : HarmonicDriveParams
@@ -464,7 +464,7 @@ class SynthesisParams:
     ----------
     plant : {"position_integral", "paper_literal"}
         ``position_integral``: the project's augmented plant with the integral of the position
-        error only (3 states); ``paper_literal``: eq. 26 as printed (infeasible, DESIGN §6).
+        error only (3 states); ``paper_literal``: eq. 26 as printed (infeasible, docs/design.md §6).
     disc_center, disc_radius : float
         Pole region D(q, r): the disc centred at -disc_center with radius disc_radius (1/s).
     weight_integral, weight_position, weight_velocity : float

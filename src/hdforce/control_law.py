@@ -10,7 +10,7 @@ deterministic: the same samples give bit-identical commands.
 
 Two laws share this class (``controller.law``):
 
-``project`` (default; DESIGN §6, ``docs/paper_mapping.md``)
+``project`` (default; docs/design.md §6, ``docs/paper_mapping.md``)
     motion in error coordinates ``x = [∫e, e, ė]`` (e = q - q_d) with q̈_d feedforward:
     ``a = q̈_d + v``, ``v = C_c x_c + D_c x``; link torque
     ``u = (a - f̂ - ĥ - ω̂) / ĝ - τ_d + z_τ`` with the feedforward ``τ_d = J_Φ,i f_d`` and the

@@ -11,8 +11,8 @@ wave-generator torsion seen through the gear (eq. 13, project signs)::
 
     delta = arctan(C_f tau_f) / (C_f K_fo) + dtheta_g(tau_g) / N
 
-Joint torque estimate, eq. 14 with the corrected prefactor 1/C_f (DESIGN §6; the paper prints
-1/C_g) and the project's sign convention::
+Joint torque estimate, eq. 14 with the corrected prefactor 1/C_f (docs/design.md §6; the paper
+prints 1/C_g) and the project's sign convention::
 
     tau_f = (1 / C_f) tan(C_f K_fo (delta - dtheta_g(tau_g) / N))     (eq. 14 corrected)
 
@@ -41,7 +41,7 @@ before any valid sample) with :attr:`TorqueEstimate.invalid` set, and counts the
 :attr:`TorqueEstimator.invalid_count`. The caller (control law) decides what to do with a
 flagged estimate (hold, fault, safe state); :attr:`TorqueEstimate.flagged` is the one test.
 
-Constraint torque, eq. 15 corrected (DESIGN §6): with τ_c the environment's torque on the
+Constraint torque, eq. 15 corrected (docs/design.md §6): with τ_c the environment's torque on the
 robot (eq. 17), ``tau_c_hat = tau_free(t) - tau_hat`` where ``tau_free`` is the torque the
 same motion needed in free space (a :class:`~hdforce.baseline.FreeSpaceBaseline`).
 """
@@ -202,7 +202,7 @@ class TorqueEstimator:
 
 
 def constraint_torque(tau_hat: float, tau_free: float) -> float:
-    """Eq. 15 corrected (DESIGN §6): τ̂_c = τ_free - τ̂ (N·m).
+    """Eq. 15 corrected (docs/design.md §6): τ̂_c = τ_free - τ̂ (N·m).
 
     τ_c is the environment's torque on the robot (eq. 17: ``M q̈ + ... = u + τ_c``): with the
     same motion, ``u_free = u_constrained + τ_c``.

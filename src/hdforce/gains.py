@@ -4,7 +4,7 @@ The gains are the full-order dynamic output-feedback controller of eq. 45 (state
 ``A_c, B_c, C_c, D_c``), synthesized by :func:`hdforce.lmi.synthesize` for the augmented plant
 of the configuration's ``controller.synthesis`` section, and the closed-loop Lyapunov matrix
 ``P`` (the paper's P₁, eq. 62) used by the adaptation signal ``B_eᵀ P₁ x_e`` (eqs. 41-44 as
-corrected, DESIGN §6).
+corrected, docs/design.md §6).
 
 A gains file records the fingerprint of the synthesis section it was made from;
 :func:`load_gains` refuses a file whose fingerprint does not match the configuration

@@ -1,6 +1,6 @@
 """The harmonic drive's nonlinear compliance (section 2, eqs. 9-13), plain numpy.
 
-Sign convention of the project (DESIGN section 5, ``docs/paper_mapping.md``): the motor-side
+Sign convention of the project (docs/design.md §5, ``docs/paper_mapping.md``): the motor-side
 encoder counts in the direction that makes the link-side deflection
 
     delta = theta_m / N - q                                   (eq. 5 with eq. 4's sign folded in)

@@ -8,7 +8,7 @@ Two augmented plants (``controller.synthesis.plant``):
     command and ``w`` the disturbance acceleration (RBF approximation error and torque-error
     effect, the paper's ΔT of eq. 47). State ``x = [∫e, e, ė]``; the integral is of the
     POSITION error only (eq. 26 integrates the full output error, which makes the plant
-    unstabilizable, DESIGN §6).
+    unstabilizable, docs/design.md §6).
 ``paper_literal`` (eq. 26 as printed)
     ``x̄ = [e_1; q; q̇]`` with ``e_1 = ∫(y_d - y)`` (2 states), ``Ā = [[0, -C_i], [0, A_i]]``,
     ``B̄ = [0; B_i]``, ``R = [I; 0]``, ``C̄ = diag(I, C_i)``. Its mode ``e_1[2] + q`` is fixed at
@@ -507,7 +507,7 @@ def _cvxpy_version() -> str:
 
 
 def synthesize(params: SynthesisParams, *, solver: str = SOLVER) -> Gains:
-    """Synthesize the module controller for ``params`` (DESIGN §6, section 4.2).
+    """Synthesize the module controller for ``params`` (docs/design.md §6, section 4.2).
 
     Steps: build the augmented plant; PBH test (an unstabilizable mode raises a SynthesisError
     that names it); minimize γ subject to the H∞ and disc LMIs; re-solve at
@@ -556,8 +556,8 @@ def _check_controller_stable(gains: Gains) -> None:
     direction the module's loop is open and the controller state evolves with A_c alone: an
     unstable A_c then drifts and the force loop ends up fighting it. Measured in config a with
     an A_c eigenvalue at +0.29 1/s: the force-loop integral of joint 2 doubled every ~2.5 s and
-    the force error grew from 0.01 N to 0.025 N between t = 10 s and 20 s (DESIGN §6 notes the
-    same kind of slow drift).
+    the force error grew from 0.01 N to 0.025 N between t = 10 s and 20 s (docs/design.md §6
+    notes the same kind of slow drift).
     """
     eig = np.linalg.eigvals(gains.A_c)
     worst = float(np.max(eig.real))

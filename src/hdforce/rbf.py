@@ -23,7 +23,7 @@ so that 1/ĝ stays bounded whatever the weights do.
 Adaptive laws, eqs. 41-44 in dimensionally correct form
 -------------------------------------------------------
 The paper's adaptation signal ``Y B̄ x̄ - N B̄ x_c`` has the wrong dimensions and sign
-(DESIGN §6). With the closed loop (eq. 47) ``ẋ_e = A_e x_e + B_e d_e + B_e Δ`` where
+(docs/design.md §6). With the closed loop (eq. 47) ``ẋ_e = A_e x_e + B_e d_e + B_e Δ`` where
 ``Δ = (f - f̂) + (g - ĝ)(u + τ_c) + h - ĥ - ω̂`` is the acceleration mismatch (the robust term
 enters the control, and hence Δ, as ``-ω̂``), take
 

@@ -5,11 +5,11 @@ Everything here is a thin helper around rclpy message types; no control or physi
 Discovery
     :func:`ensure_local_discovery` must be called before every ``rclpy.init`` of the project:
     it sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value, so that no
-    discovery traffic leaves the machine (DESIGN §4).
+    discovery traffic leaves the machine (docs/design.md §4).
 QoS
     :data:`CONTROL_QOS` (reliable, keep last 10, volatile) for the encoder and command topics: it
     lost 0 of 5,000 messages at 1 kHz across processes, where best effort depth 1 lost ~1.4 %
-    (DESIGN §4). :data:`TRUTH_QOS` (reliable, keep last 100) is for what only recorders read
+    (docs/design.md §4). :data:`TRUTH_QOS` (reliable, keep last 100) is for what only recorders read
     (``/sim/*`` ground truth, telemetry): a reliable keep-last writer drops samples that a
     CPU-starved reader has not acknowledged when its history is full, so these keep more.
 Stamps
@@ -18,7 +18,7 @@ Stamps
     run with control period ``period_ns`` has stamp ``k * period_ns``.
 JointState
     :func:`joint_state` fills a message from Python lists (cheaper than numpy arrays: ~8 µs vs
-    ~14 µs, DESIGN §4). Encoder messages carry no effort (the system is torque-sensorless).
+    ~14 µs, docs/design.md §4). Encoder messages carry no effort (the system is torque-sensorless).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-#: Environment variable that limits DDS discovery (DESIGN §4).
+#: Environment variable that limits DDS discovery (docs/design.md §4).
 DISCOVERY_RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 def reliable_qos(depth: int) -> QoSProfile:
@@ -46,7 +46,7 @@ def reliable_qos(depth: int) -> QoSProfile:
 
 
 #: The encoder and command topics: reliable, keep last 10 (lost 0 of 5,000 at 1 kHz across
-#: processes, where best effort depth 1 lost ~1.4 %, DESIGN §4).
+#: processes, where best effort depth 1 lost ~1.4 %, docs/design.md §4).
 CONTROL_QOS = reliable_qos(10)
 
 #: What only recorders read (``/sim/*`` ground truth, telemetry, ``/clock``): keep last 100, as

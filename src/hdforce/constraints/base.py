@@ -57,7 +57,7 @@ class ConstraintParams:
     """Base of every constraint type's parameters (the ``constraint`` section of a config).
 
     The constraint is bilateral (the end effector rides in a frictionless slot) because the
-    paper's desired force changes sign (docs/design.md, "The simulated robot").
+    paper's desired force changes sign (docs/design.md §5).
     """
 
     #: The ``constraint.type`` key of the configuration file.
