@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -172,28 +173,31 @@ def test_constraint_torque_sign_and_baseline() -> None:
     assert ConstraintTorqueEstimator(base, "joint1").update(0.0, 1.5) == pytest.approx(3.0)
 
 
-def _inverse_via_methods(c: Compliance, delta: float, tol: float = 1e-14) -> float:
-    """The Newton iteration of Compliance.torque_from_deflection written with the public
-    deflection()/compliance() methods (the form it had before its loop was inlined)."""
-    s = 1.0 if delta >= 0.0 else -1.0
-    target = abs(delta)
-    p = c.params
-    wg_max = 1.0 / (p.C_g * p.K_go * c.gear_ratio)
-    arg = p.C_f * p.K_fo * (target - wg_max)
-    tau = math.tan(arg) / p.C_f if arg > 0.0 else 0.0
-    for _ in range(100):
-        err = c.deflection(tau) - target
-        if abs(err) <= tol:
-            break
-        step = err / c.compliance(tau)
-        tau -= step
-        if abs(step) <= 1e-15 * max(1.0, abs(tau)):
-            break
-    return s * tau
+def _eq13_deflection(hd: Any, n: float, tau: float) -> float:
+    """Eq. 13 written out from the paper's eqs. 10 and 12 (link side, motor-side wave
+    generator at τ/N): independent of hdforce.harmonic_drive."""
+    tg = tau / n
+    wg = math.copysign((1.0 - math.exp(-hd.C_g * abs(tg))) / (hd.C_g * hd.K_go), tg)
+    return math.atan(hd.C_f * tau) / (hd.C_f * hd.K_fo) + wg / n
 
 
-def test_inlined_inverse_is_bit_identical_to_the_method_form() -> None:
-    """The fast (inlined) inverse gives the very same floats as the method-based Newton."""
+def _eq13_inverse(hd: Any, n: float, delta: float) -> float:
+    """τ with eq. 13's deflection equal to ``delta``, by bracketing and Brent's method."""
+    from scipy.optimize import brentq
+
+    if delta == 0.0:
+        return 0.0
+    sign = math.copysign(1.0, delta)
+    hi = 1.0
+    while sign * _eq13_deflection(hd, n, sign * hi) < abs(delta):
+        hi *= 2.0
+    lo, hi = (0.0, hi) if delta > 0 else (-hi, 0.0)
+    return float(brentq(lambda t: _eq13_deflection(hd, n, t) - delta, lo, hi,
+                        xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=500))
+
+
+def test_inverse_matches_an_independent_solution_of_eq_13() -> None:
+    """torque_from_deflection against eq. 13 written out here and solved by Brent's method."""
     rng = np.random.default_rng(11)
     for hd in (HD, replace(HD, C_f=0.03, C_g=0.5), replace(HD, K_go=40.0)):
         c = Compliance(hd, N)
@@ -201,7 +205,13 @@ def test_inlined_inverse_is_bit_identical_to_the_method_form() -> None:
         deltas = np.concatenate([rng.uniform(-0.999, 0.999, 300) * dmax,
                                  rng.uniform(-1e-3, 1e-3, 100) * dmax, [0.0, -0.0]])
         for d in deltas:
-            assert c.torque_from_deflection(float(d)) == _inverse_via_methods(c, float(d))
+            tau = c.torque_from_deflection(float(d))
+            ref = _eq13_inverse(hd, N, float(d))
+            # the inverse stops at |deflection error| <= 1e-14 rad: that, in torque
+            slope = 1.0 / (1.0 / (hd.K_fo * (1.0 + (hd.C_f * ref) ** 2))
+                           + math.exp(-hd.C_g * abs(ref) / N) / (hd.K_go * N * N))
+            assert abs(tau - ref) <= 2e-14 * slope + 4e-16 * abs(ref), (d, tau, ref)
+            assert abs(_eq13_deflection(hd, N, tau) - float(d)) <= 1.5e-14
         assert c == Compliance(hd, N) and "_dmax" not in repr(c)
     with pytest.raises(ValueError, match="outside"):
         Compliance(HD, N).torque_from_deflection(Compliance(HD, N).max_deflection())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import subprocess
 import sys
@@ -120,6 +121,28 @@ def _random_states(ph: Physics, rng: np.random.Generator, count: int) -> list[An
     return out
 
 
+def _eq13_deflection(hd: Any, n: float, tau: float) -> float:
+    """Eq. 13 from the paper's eqs. 10 and 12 (link side; wave generator at τ/N, motor side)."""
+    tg = tau / n
+    wg = math.copysign((1.0 - math.exp(-hd.C_g * abs(tg))) / (hd.C_g * hd.K_go), tg)
+    return math.atan(hd.C_f * tau) / (hd.C_f * hd.K_fo) + wg / n
+
+
+def _eq13_torque(hd: Any, n: float, tau_lim: float, delta: float) -> float:
+    """The simulator's transmitted torque for ``delta``, independent of hdforce's code."""
+    from scipy.optimize import brentq
+
+    d_lim = _eq13_deflection(hd, n, tau_lim)
+    if abs(delta) > d_lim:
+        k_end = 1.0 / (1.0 / (hd.K_fo * (1.0 + (hd.C_f * tau_lim) ** 2))
+                       + math.exp(-hd.C_g * tau_lim / n) / (hd.K_go * n * n))
+        return math.copysign(tau_lim + k_end * (abs(delta) - d_lim), delta)
+    if delta == 0.0:
+        return 0.0
+    return float(brentq(lambda t: _eq13_deflection(hd, n, t) - delta, -tau_lim, tau_lim,
+                        xtol=1e-13, rtol=4 * np.finfo(float).eps, maxiter=500))
+
+
 @pytest.mark.skipif(passive.backend().kind != "c", reason="no C compiler")
 @pytest.mark.parametrize("n,mount", [(2, ["serial", "base"]), (6, None)])
 def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | None) -> None:
@@ -134,11 +157,13 @@ def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | 
         fp, tp = py(ph.params, qpos, qvel, ph.model.nv, n)
         np.testing.assert_allclose(fc, fp, rtol=0, atol=1e-12 * max(1.0, np.abs(fp).max()))
         np.testing.assert_allclose(tc, tp, rtol=0, atol=1e-12 * max(1.0, np.abs(tp).max()))
-        comp = ph.compliances
+        # against eq. 13 written out in this file and solved by Brent's method (the model law
+        # up to tau_model_limit, continued linearly with the end slope beyond it)
         dl = qpos[ph.built.rotor_qadr] / ph.gear_ratios - ph.built.chain.module_from_relative(
             qpos[ph.built.link_qadr])
-        want = [c.simulator_torque(float(x)) for c, x in zip(comp, dl, strict=True)]
-        np.testing.assert_allclose(tc, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()))
+        want = [_eq13_torque(m.harmonic_drive, m.gear_ratio, c.tau_model_limit, float(x))
+                for m, c, x in zip(cfg.plant.modules, ph.compliances, dl, strict=True)]
+        np.testing.assert_allclose(tc, want, rtol=1e-10, atol=1e-9)
     ph.close()
 
 
