@@ -47,13 +47,27 @@ def _run(cfg: Config, duration: float, in_process: bool, tmp_path: Path,
     return compute_metrics(cfg, result.record, (1.0, duration), result.loop)
 
 
+# Bounds for these short runs (smooth start 0.5 s, window [1 s, end]), derived from a measured
+# run, not from the README's 20 s figures (0.01 N, 0.01 mrad over [5, 20] s). The lockstep graph
+# gives the numbers of the middleware-free loop (hdforce.closed_loop.simulate) bit for bit;
+# measured with it on these exact overrides and windows (ideal encoders):
+#   config b, 2.0 s:  force error max 0.0018 N (rms 0.00038), position error max 0.0130 mrad
+#   config a, 1.5 s:  force error max 0.0036 N (rms 0.0013),  position error max 0.0105 mrad
+# The README's 0.01 N holds here with margin and is the force bound. Position is still settling
+# 0.5 s after the smooth start (0.013 mrad > the README's 0.01 mrad over [5, 20] s), so its
+# bound is the measured worst case with 50 % margin: 0.02 mrad. Either fails on a regression of
+# the law, the estimator or the lockstep loop that the old 0.05 N / 1 mrad let through.
+FORCE_ERROR_MAX_N = 0.01
+POSITION_ERROR_MAX_RAD = 2e-5
+
+
 def _check_tracking(m: dict[str, Any], duration: float) -> None:
     assert m["loop"]["cycles"] == pytest.approx(duration * 1000 + 1, abs=2)
     assert m["loop"]["missed_commands"] == 0
     for joint, s in m["position_error_rad"].items():
-        assert s["max"] < 1e-3, (joint, s)
-    # the force converges onto f_d within a second of the end of the smooth start
-    assert m["force_error_n"]["max"] < 0.05, m["force_error_n"]
+        assert s["max"] < POSITION_ERROR_MAX_RAD, (joint, s)
+    # the force converges onto f_d within half a second of the end of the smooth start
+    assert m["force_error_n"]["max"] < FORCE_ERROR_MAX_N, m["force_error_n"]
     for joint, s in m["torque_estimate_error_nm"].items():
         assert s["rms_percent_of_peak"] < 1.0, (joint, s)
 
