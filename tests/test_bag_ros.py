@@ -135,7 +135,8 @@ def test_sigkilled_recorder_loses_at_most_the_last_second(
         assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, 30.0), \
             "the recorder never subscribed"
         ex.shutdown()
-        kill_after = random.uniform(*kill_window)
+        # seeded: the same kill time on every run (per storage and window)
+        kill_after = random.Random(f"{storage}{kill_window}").uniform(*kill_window)
         t0 = time.monotonic()
         kill_wall = None
         k = 0
