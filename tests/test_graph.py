@@ -48,9 +48,9 @@ def _run(cfg: Config, duration: float, in_process: bool, tmp_path: Path,
 
 
 # Bounds for these short runs (smooth start 0.5 s, window [1 s, end]), derived from a measured
-# run, not from the README's 20 s figures (0.01 N, 0.01 mrad over [5, 20] s). The lockstep graph
-# gives the numbers of the middleware-free loop (hdforce.closed_loop.simulate) bit for bit;
-# measured with it on these exact overrides and windows (ideal encoders):
+# run, not from the README's 20 s figures (0.01 N, 0.01 mrad over [5, 20] s). Measured with the
+# middleware-free loop (hdforce.closed_loop.simulate) on these exact overrides and windows (ideal
+# encoders); the in-process graph run of config b gave the same figures to 1e-11 N:
 #   config b, 2.0 s:  force error max 0.0018 N (rms 0.00038), position error max 0.0130 mrad
 #   config a, 1.5 s:  force error max 0.0036 N (rms 0.0013),  position error max 0.0105 mrad
 # The README's 0.01 N holds here with margin and is the force bound. Position is still settling
