@@ -242,3 +242,31 @@ def test_the_simulated_mechanism_holds_the_end_effector_on_the_surface(
         assert worst < 1e-5          # ... and stayed on it (soft equality, m)
         # the environment pushes: the constraint carries a force
         assert abs(gt.constraint_force) > 0.1
+
+
+def test_ellipse_workpiece_task_tracks_like_the_wall() -> None:
+    """config/variants/ellipse_a.yaml in the lockstep loop without middleware, 1.5 s with a
+    0.5 s smooth start, window [1, 1.5] s. Measured (ideal encoders): force error max 0.0034 N
+    (config a on its wall: 0.0036 N), position error max 0.0105 mrad; the bounds are those of
+    tests/test_graph.py for the same run length (0.01 N, 0.02 mrad). The 20 s figures:
+    ``python scripts/constraint_run.py config/config_a.yaml config/variants/ellipse_a.yaml``."""
+    from hdforce.baseline import FreeSpaceBaseline
+    from hdforce.closed_loop import simulate
+    from hdforce.controller_gains import gains_for
+    from hdforce.evaluation import compute_metrics
+
+    cfg = load_config("config/variants/ellipse_a.yaml").with_overrides(
+        {"task": {"smooth_start": 0.5}})
+    assert cfg.constraint.type == "ellipse"
+    gains = gains_for(cfg)
+    free = simulate(cfg, 1.5, constrained=False, gains=gains)
+    baseline = FreeSpaceBaseline.from_samples(free.time, free.tau_hat, list(cfg.joint_names),
+                                              cfg.fingerprint())
+    rec = simulate(cfg, 1.5, baseline=baseline, gains=gains)
+    m = compute_metrics(cfg, rec, (1.0, 1.5), {})
+    assert m["force_error_n"]["max"] < 0.01, m["force_error_n"]
+    for joint, s in m["position_error_rad"].items():
+        assert s["max"] < 2e-5, (joint, s)
+    # the workpiece carries the commanded force (f_d = 10 sin t: 8.4-10 N over the window)
+    sel = rec.time >= 1.0
+    assert np.min(rec.constraint_force[sel]) > 8.0
