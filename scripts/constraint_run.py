@@ -11,7 +11,7 @@ joint (mrad) and torque-estimate error rms (N·m) over the evaluation window.
 
 e.g. the ellipse workpiece next to the wall of configuration a::
 
-    python scripts/constraint_run.py config/config_a.yaml config/variants/ellipse_a.yaml
+    python scripts/constraint_run.py config/ideal/config_a.yaml config/variants/ellipse_a.yaml
 """
 
 from __future__ import annotations

@@ -15,6 +15,8 @@ from hdforce.reference import TaskReference
 
 CONFIG_A = "config/config_a.yaml"
 CONFIG_B = "config/config_b.yaml"
+IDEAL_A = "config/ideal/config_a.yaml"
+IDEAL_B = "config/ideal/config_b.yaml"
 
 
 def _samples(n: int) -> list[ModuleSample]:
@@ -50,7 +52,8 @@ def test_commands_saturate_and_stay_finite() -> None:
     limit = cfg.nominal.module("joint1").motor_torque_limit
     # a huge position error
     for k in range(50):
-        c = law.update(ModuleSample(k * 1e-3, 100.0 * 2.5, 0.0, 2.5, 0.0), 1e-3)
+        c = law.update(ModuleSample(k * 1e-3, motor_angle=100.0 * 2.5, link_angle=2.5,
+                                    motor_velocity=0.0, link_velocity=0.0), 1e-3)
         assert math.isfinite(c.motor_torque)
         assert abs(c.motor_torque) <= limit
     assert c.telemetry.saturated == 1.0
@@ -68,7 +71,7 @@ def test_wrong_gain_shapes_are_refused() -> None:
 
 
 def test_nominal_model_uses_the_nominal_parameters_only() -> None:
-    cfg = load_config(CONFIG_A)
+    cfg = load_config(IDEAL_A)
     heavy = cfg.with_overrides({"nominal": {"joint1": {"link": {"mass": 2.4}}}})
     ref = TaskReference(cfg).at(0.0)
     m_true, _ = LocalNominalModel(cfg, "joint1").terms(1.0, 0.0, ref)
@@ -91,7 +94,7 @@ def test_paper_literal_law_is_a_different_law() -> None:
     assert ta != tb
 
 
-@pytest.mark.parametrize("path", [CONFIG_A, CONFIG_B])
+@pytest.mark.parametrize("path", [IDEAL_A, IDEAL_B])
 def test_free_space_tracking_in_the_lockstep_loop(path: str) -> None:
     from hdforce.closed_loop import simulate
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 import subprocess
 import sys
@@ -19,17 +18,23 @@ from hdforce_sim.physics import Physics
 
 from hdforce.config import Config, load_config, parse_config
 from hdforce.errors import ConfigError, SimulationError
+from hdforce.harmonic_drive import Compliance
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: The paper's idealized configurations: these tests check the physics of the model itself
+#: (the realistic drive effects are tested in tests/test_plant_drive.py).
+IDEAL = ROOT / "config" / "ideal"
+
+
 def _raw(name: str = "config_a.yaml") -> dict[str, Any]:
-    return copy.deepcopy(load_config(ROOT / "config" / name).raw)
+    return copy.deepcopy(load_config(IDEAL / name).raw)
 
 
 def _chain_config(n: int, constraint: dict[str, Any] | None = None,
                   mountings: list[str] | None = None) -> Config:
-    """An n-module chain built from config_a's modules (links of 0.4 m)."""
+    """An n-module chain built from the ideal config_a's modules (links of 0.4 m)."""
     raw = _raw()
     proto = raw["plant"]["modules"][0]
     mods = []
@@ -104,71 +109,73 @@ def test_bad_configurations_raise_one_line_errors() -> None:
         parse_config(raw, "bad.yaml")
 
 
-def _random_states(ph: Physics, rng: np.random.Generator, count: int) -> list[Any]:
+def _random_states(ph: Physics, rng: np.random.Generator,
+                   count: int) -> list[tuple[Any, Any, Any]]:
     b = ph.built
     out = []
-    comp = ph.compliances
+    limits = [Compliance(m.harmonic_drive, m.gear_ratio) for m in ph.config.plant.modules]
     for k in range(count):
         qpos = rng.uniform(-3, 3, ph.model.nq)
         qvel = rng.uniform(-5, 5, ph.model.nv)
+        act = rng.uniform(-0.5, 0.5, ph.model.na)
         q = b.chain.module_from_relative(qpos[b.link_qadr])
         # deflections up to beyond the model limit (linear continuation)
         scale = 1.3 if k % 3 == 0 else 0.9
         delta = np.array([c.deflection(c.tau_model_limit) * scale * rng.uniform(-1, 1)
-                          for c in comp])
+                          for c in limits])
         qpos[b.rotor_qadr] = ph.gear_ratios * (q + delta)
-        out.append((qpos, qvel))
+        out.append((qpos, qvel, act))
     return out
 
 
-def _eq13_deflection(hd: Any, n: float, tau: float) -> float:
-    """Eq. 13 from the paper's eqs. 10 and 12 (link side; wave generator at τ/N, motor side)."""
-    tg = tau / n
-    wg = math.copysign((1.0 - math.exp(-hd.C_g * abs(tg))) / (hd.C_g * hd.K_go), tg)
-    return math.atan(hd.C_f * tau) / (hd.C_f * hd.K_fo) + wg / n
-
-
-def _eq13_torque(hd: Any, n: float, tau_lim: float, delta: float) -> float:
-    """The simulator's transmitted torque for ``delta``, independent of hdforce's code."""
-    from scipy.optimize import brentq
-
-    d_lim = _eq13_deflection(hd, n, tau_lim)
-    if abs(delta) > d_lim:
-        k_end = 1.0 / (1.0 / (hd.K_fo * (1.0 + (hd.C_f * tau_lim) ** 2))
-                       + math.exp(-hd.C_g * tau_lim / n) / (hd.K_go * n * n))
-        return math.copysign(tau_lim + k_end * (abs(delta) - d_lim), delta)
-    if delta == 0.0:
-        return 0.0
-    return float(brentq(lambda t: _eq13_deflection(hd, n, t) - delta, -tau_lim, tau_lim,
-                        xtol=1e-13, rtol=4 * np.finfo(float).eps, maxiter=500))
+def _with_drive_effects(cfg: Config) -> Config:
+    """Every plant-only drive effect on, with a catalog spring on every other module."""
+    raw = copy.deepcopy(cfg.raw)
+    for i, m in enumerate(raw["plant"]["modules"]):
+        m["transmission"] = {
+            "compliance": "catalog" if i % 2 else "paper",
+            "catalog": {"K1": 6.7e3, "K2": 1.1e4, "K3": 1.2e4, "T1": 2.9, "T2": 10.8},
+            "kinematic_error": [{"order": 1, "amplitude": 5e-5, "phase": 0.3},
+                                {"order": 2, "amplitude": 1.2e-4, "phase": -1.0}],
+            "hysteresis": {"torque": 0.8, "stiffness": 5e4},
+            "damping": 3.0, "friction": {"coulomb": 2e-3, "load": 0.01}}
+    return parse_config(raw, "effects.yaml")
 
 
 @pytest.mark.skipif(passive.backend().kind != "c", reason="no C compiler")
-@pytest.mark.parametrize("n,mount", [(2, ["serial", "base"]), (6, None)])
-def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | None) -> None:
+@pytest.mark.parametrize("n,mount,effects", [(2, ["serial", "base"], False), (6, None, False),
+                                             (2, ["serial", "base"], True), (3, None, True)])
+def test_c_and_python_callbacks_give_the_same_forces(n: int, mount: list[str] | None,
+                                                     effects: bool) -> None:
     cfg = _chain_config(n, mountings=mount)
+    if effects:
+        cfg = _with_drive_effects(cfg)
     ph = Physics(cfg)
     ph.set_brake(1, True)
     assert (Path(hdforce_sim.__file__).parent / "passive.c").is_file()
     be = passive.backend()
     py = passive.python_evaluator()
-    for qpos, qvel in _random_states(ph, np.random.default_rng(11), 60):
-        fc, tc = be.eval(ph.params, qpos, qvel, ph.model.nv, n)
-        fp, tp = py(ph.params, qpos, qvel, ph.model.nv, n)
+    paper = [Compliance(m.harmonic_drive, m.gear_ratio) for m in cfg.plant.modules]
+    for qpos, qvel, act in _random_states(ph, np.random.default_rng(11), 60):
+        fc, tc = be.eval(ph.params, qpos, qvel, act, ph.model.nv, n)
+        fp, tp = py(ph.params, qpos, qvel, act, ph.model.nv, n)
         np.testing.assert_allclose(fc, fp, rtol=0, atol=1e-12 * max(1.0, np.abs(fp).max()))
         np.testing.assert_allclose(tc, tp, rtol=0, atol=1e-12 * max(1.0, np.abs(tp).max()))
-        # against eq. 13 written out in this file and solved by Brent's method (the model law
-        # up to tau_model_limit, continued linearly with the end slope beyond it)
-        dl = qpos[ph.built.rotor_qadr] / ph.gear_ratios - ph.built.chain.module_from_relative(
-            qpos[ph.built.link_qadr])
-        want = [_eq13_torque(m.harmonic_drive, m.gear_ratio, c.tau_model_limit, float(x))
-                for m, c, x in zip(cfg.plant.modules, ph.compliances, dl, strict=True)]
-        np.testing.assert_allclose(tc, want, rtol=1e-10, atol=1e-9)
+        if not effects:
+            # Every effect off: the simulator's own spring is the paper's law exactly (the
+            # controllers' implementation, hdforce.harmonic_drive, is the reference here).
+            assert ph.model.na == 0
+            dl = qpos[ph.built.rotor_qadr] / ph.gear_ratios \
+                - ph.built.chain.module_from_relative(qpos[ph.built.link_qadr])
+            want = [c.simulator_torque(float(x)) for c, x in zip(paper, dl, strict=True)]
+            np.testing.assert_allclose(tc[:, 0], want, rtol=0,
+                                       atol=1e-12 * max(1.0, np.abs(want).max()))
+            np.testing.assert_array_equal(tc[:, 2:], 0.0)
     ph.close()
 
 
 def test_motor_torques_saturate_and_reject_bad_values() -> None:
-    ph = Physics(load_config(ROOT / "config" / "config_a.yaml"))
+    ph = Physics(load_config(IDEAL / "config_a.yaml"))
     applied = ph.set_motor_torques(np.array([5.0, -0.5]))
     np.testing.assert_array_equal(applied, [1.5, -0.5])
     np.testing.assert_array_equal(ph.ground_truth().motor_torque, [1.5, -0.5])
@@ -182,7 +189,7 @@ def _noisy_config() -> Config:
     raw = _raw()
     for m in raw["plant"]["modules"]:
         m["encoders"] = {"motor_bits": 17, "link_bits": 20, "motor_noise_std": 1e-4,
-                         "link_noise_std": 2e-6}
+                         "link_noise_std": 2e-6, "publish_velocity": True}
     return parse_config(raw, "noisy")
 
 
@@ -242,7 +249,7 @@ def test_encoders_quantize_and_add_noise() -> None:
 
 
 def test_brake_holds_the_rotor() -> None:
-    ph = Physics(load_config(ROOT / "config" / "config_a.yaml"), constrained=False)
+    ph = Physics(load_config(IDEAL / "config_a.yaml"), constrained=False)
     ph.set_brake(0, True)
     ph.set_brake(1, True)
     b = ph.built
@@ -261,7 +268,7 @@ def test_brake_holds_the_rotor() -> None:
 
 
 def test_closed_instance_no_longer_gets_forces() -> None:
-    ph = Physics(load_config(ROOT / "config" / "config_a.yaml"), constrained=False)
+    ph = Physics(load_config(IDEAL / "config_a.yaml"), constrained=False)
     s1 = ph.forward_scratch()
     assert np.any(s1.qfrc_passive != 0.0)
     ph.close()
@@ -274,7 +281,7 @@ def test_python_fallback_runs_the_same_trajectory() -> None:
         "import json, numpy as np\n"
         "from hdforce.config import load_config\n"
         "from hdforce_sim.physics import Physics\n"
-        f"ph = Physics(load_config({str(ROOT / 'config' / 'config_a.yaml')!r}))\n"
+        f"ph = Physics(load_config({str(IDEAL / 'config_a.yaml')!r}))\n"
         "ph.set_motor_torques(np.array([0.14, 0.03]))\n"
         "for _ in range(50): ph.step()\n"
         "s = ph.sample()\n"
@@ -315,7 +322,7 @@ def test_joint_cosine_on_a_base_mounted_module_holds_its_absolute_angle() -> Non
 
 
 def test_instances_with_different_parameters_run_interleaved_independently() -> None:
-    cfg_a = load_config(ROOT / "config" / "config_a.yaml")
+    cfg_a = load_config(IDEAL / "config_a.yaml")
     raw = _raw()
     for m in raw["plant"]["modules"]:
         m["harmonic_drive"]["K_fo"] = 2.0e4

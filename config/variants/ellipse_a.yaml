@@ -1,9 +1,9 @@
-# Configuration a on a curved workpiece: the wall x = 1 m of config_a.yaml replaced by an
-# ellipse (hdforce.constraints.ellipse) with semi-axes 1 m (x) and 2 m (y) centred at
+# Configuration a on a curved workpiece: the wall x = 1 m of config/ideal/config_a.yaml replaced
+# by an ellipse (hdforce.constraints.ellipse) with semi-axes 1 m (x) and 2 m (y) centred at
 # (0, tan 1), so the paper's q(0) = (1, 1) (end effector at (1, tan 1)) is the end of its x
 # axis, where |grad phi| = 1 and f is the normal force in N. Over the task the end effector
-# moves down to y = 0.28 m, where the surface has come 0.23 m in from x = 1.
-# Everything else is config_a.yaml.
+# moves down to y = 0.30 m, where the surface has come 0.22 m in from x = 1.
+# Everything else is config/ideal/config_a.yaml (the paper's idealized world).
 name: ellipse_a
 
 plant:
@@ -18,7 +18,7 @@ plant:
       friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
                  motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
       motor_torque_limit: 1.5    # N m, motor side (150 N m at the link)
-      encoders: {motor_bits: 0, link_bits: 0}   # 0 = ideal; see config/variants for 17/20 bit
+      encoders: {motor_bits: 0, link_bits: 0, publish_velocity: true}   # ideal: exact angles and velocities
       link: {length: 1.0, mass: 2.0, com: 0.5, inertia: 0.16666667}
     - name: joint2
       mounting: base
@@ -29,7 +29,7 @@ plant:
       friction: {link_viscous: 0.2, link_coulomb: 0.1, motor_viscous: 1.0e-5,
                  motor_coulomb: 1.0e-3, coulomb_velocity_scale: 0.01}
       motor_torque_limit: 1.5
-      encoders: {motor_bits: 0, link_bits: 0}
+      encoders: {motor_bits: 0, link_bits: 0, publish_velocity: true}
       link: {length: 0.85081572, mass: 1.5, com: 0.42540786, inertia: 0.09048596}
 
 # What the controllers are told; per-module overrides of the plant, e.g.
