@@ -249,7 +249,8 @@ def test_ellipse_workpiece_task_tracks_like_the_wall() -> None:
     0.5 s smooth start, window [1, 1.5] s. Measured (ideal encoders): force error max 0.0034 N
     (config a on its wall: 0.0036 N), position error max 0.0105 mrad; the bounds are those of
     tests/test_graph.py for the same run length (0.01 N, 0.02 mrad). The 20 s figures:
-    ``python scripts/constraint_run.py config/ideal/config_a.yaml config/variants/ellipse_a.yaml``."""
+    ``python scripts/constraint_run.py config/ideal/config_a.yaml
+    config/variants/ellipse_a.yaml``."""
     from hdforce.baseline import FreeSpaceBaseline
     from hdforce.closed_loop import simulate
     from hdforce.controller_gains import gains_for
