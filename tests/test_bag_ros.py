@@ -30,7 +30,8 @@ import pytest
 from conftest import make_executor, ros_env, spin_until
 from test_bag_io import _same_fields, project_messages
 
-from hdforce.bag import BagReader, BagWriter, repair_bag
+from hdforce.bag import BagReader, BagWriter
+from hdforce.bag_repair import repair_bag
 
 
 def test_recorder_round_trips_every_project_type(ros_context: Any, tmp_path: Path) -> None:
@@ -39,8 +40,8 @@ def test_recorder_round_trips_every_project_type(ros_context: Any, tmp_path: Pat
     from rclpy.serialization import deserialize_message
 
     from hdforce.bag import typestore
-    from hdforce.nodes.common import CONTROL_QOS
     from hdforce.nodes.recorder import Recorder, message_class
+    from hdforce.ros_common import CONTROL_QOS
 
     msgs = project_messages()
     best_effort = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -119,7 +120,7 @@ def test_sigkilled_recorder_loses_at_most_the_last_second(
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import CONTROL_QOS, encoder_message
+    from hdforce.ros_common import CONTROL_QOS, encoder_message
 
     bag = tmp_path / "bag"
     topic = "/joint1/motor_encoder"
@@ -134,7 +135,8 @@ def test_sigkilled_recorder_loses_at_most_the_last_second(
         assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, 30.0), \
             "the recorder never subscribed"
         ex.shutdown()
-        kill_after = random.uniform(*kill_window)
+        # seeded: the same kill time on every run (per storage and window)
+        kill_after = random.Random(f"{storage}{kill_window}").uniform(*kill_window)
         t0 = time.monotonic()
         kill_wall = None
         k = 0
@@ -194,8 +196,8 @@ def test_replay_publishes_at_the_recorded_pace_with_clock(tmp_path: Path) -> Non
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import CONTROL_QOS, encoder_message, time_to_ns
     from hdforce.nodes.replay import replay_bag
+    from hdforce.ros_common import CONTROL_QOS, encoder_message, time_to_ns
 
     bag = tmp_path / "bag"
     n, step_ns, t0 = 200, 2_000_000, 1_700_000_000_000_000_000

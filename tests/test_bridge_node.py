@@ -26,14 +26,14 @@ from conftest import make_executor, ros_env, spin_until
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from hdforce_sim.bridge_node import SimBridgeNode
-from hdforce_sim.holding_controller import HoldingController
+from holding_controller import HoldingController
 from rclpy.context import Context
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from hdforce import ros_common as common
 from hdforce.config import Config, load_config
-from hdforce.nodes import common
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_A = ROOT / "config" / "config_a.yaml"
@@ -228,7 +228,7 @@ def test_clock_and_constraint_ground_truth_on_the_wall() -> None:
     """Config a on its wall, held with a wrong gravity feedforward: the wall carries a force.
     /clock ticks with the samples; τ_c = J_Φᵀ f with J_Φ from hdforce.kinematics; the contact
     force F gives τ_c = J_pᵀ F."""
-    from hdforce.kinematics import ConstraintFunction
+    from hdforce.constraints import make_constraint
 
     cfg = mismatched_config()
     res = run_bridge(cfg, holders(cfg), duration=0.05)
@@ -236,7 +236,7 @@ def test_clock_and_constraint_ground_truth_on_the_wall() -> None:
     stamps = [k * PERIOD_NS for k in range(51)]
     assert once(rec.clock, res.bridge_counters["republished"]) == stamps
     assert [s for s, _ in rec.tau_c] == stamps
-    phi = ConstraintFunction(cfg.constraint, cfg.plant)
+    phi = make_constraint(cfg.constraint, cfg.plant)
     forces = np.array([f for _, f in rec.force])
     assert np.max(np.abs(forces)) > 0.1          # the wall does carry the mismatch
     for (_, q, _, _), (_, tau_c), (_, f), (_, fx, fy) in zip(
@@ -373,8 +373,11 @@ class DropoutController(HoldingController):
 def test_module_missing_from_the_start_is_braked_and_the_run_goes_on() -> None:
     cfg = load_config(CONFIG_A)
     t0 = time.monotonic()
+    # The command timeout is on the wall clock (the bridge has no injectable clock): 2 s keeps
+    # a descheduled joint1 holder on a loaded 2-core box from being braked too; joint2 never
+    # answers, so it times out whatever the value.
     res = run_bridge(cfg, holders(cfg, ["joint1"]), duration=0.1, startup_timeout=0.3,
-                     command_timeout=0.2, wall_timeout=30.0)
+                     command_timeout=2.0, wall_timeout=30.0)
     assert time.monotonic() - t0 < 30.0
     c = res.bridge_counters
     assert res.finished and c["steps"] == 100

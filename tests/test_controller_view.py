@@ -12,7 +12,7 @@ from hdforce_sim.physics import Physics
 
 from hdforce.config import ConfigError, load_config, parse_config
 from hdforce.control_law import JointModuleLaw, ModuleSample
-from hdforce.gains import gains_for
+from hdforce.controller_gains import gains_for
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -48,7 +48,7 @@ small_stamps = st.sampled_from([0, 1, 999_999, 1_000_000, 2_000_000, 10**12])
 def joint_states(draw: Any) -> Any:
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import set_stamp
+    from hdforce.ros_common import set_stamp
 
     msg = JointState()
     if draw(st.booleans()):
@@ -72,7 +72,7 @@ def context() -> Iterator[Any]:
     import rclpy
     from rclpy.context import Context
 
-    from hdforce.nodes.common import ensure_local_discovery
+    from hdforce.ros_common import ensure_local_discovery
 
     ensure_local_discovery()
     ctx = Context()
@@ -83,7 +83,7 @@ def context() -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def key_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from hdforce.nodes.publisher_pinning import write_key_file
+    from hdforce.link_auth import write_key_file
 
     return write_key_file(KEY, tmp_path_factory.mktemp("key") / "link.key")
 
@@ -140,7 +140,7 @@ def test_fuzz_joint_module_message_handling(context: Any, key_file: Path, tmp_pa
 def test_fuzz_bridge_command_handling(context: Any, key_file: Path, keyed: bool) -> None:
     from hdforce_sim.bridge_node import REJECT_REASONS, SimBridgeNode
 
-    from hdforce.nodes.publisher_pinning import LinkAuth
+    from hdforce.link_auth import LinkAuth
 
     cfg = load_config(CONFIG)
     counted = ("commands_accepted", "duplicates", "ignored_braked",
@@ -154,7 +154,7 @@ def test_fuzz_bridge_command_handling(context: Any, key_file: Path, keyed: bool)
            wellformed=st.booleans(), effort=st.floats(-1e3, 1e3), stamp=small_stamps)
     def check(msg: Any, joint: int, sign: bool, wellformed: bool, effort: float,
               stamp: int) -> None:
-        from hdforce.nodes.common import set_stamp
+        from hdforce.ros_common import set_stamp
 
         if wellformed:   # so that the accepting paths are reached too
             msg.name = [bridge.names[joint]]
@@ -249,9 +249,9 @@ def run_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock
 
+    from hdforce import ros_common as common
     from hdforce.bag import BagWriter
     from hdforce.control_law import ModuleTelemetry
-    from hdforce.nodes import common
     from hdforce.nodes import run_monitor as rm
 
     cfg = load_config(CONFIG)

@@ -26,7 +26,8 @@ def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.mark.e2e
 def test_realistic_plant_across_processes(tmp_path: Path) -> None:
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.controller_gains import gains_for
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
     # A loaded 2-core box can stall a process for a second: 10 s still catches a dead module.

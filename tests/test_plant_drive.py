@@ -264,7 +264,7 @@ def test_braking_the_realistic_plant_mid_motion_stays_stable() -> None:
 
     from hdforce.config import load_config
     from hdforce.control_law import JointModuleLaw, ModuleSample
-    from hdforce.gains import gains_for
+    from hdforce.controller_gains import gains_for
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "config_a.yaml")
     laws = [JointModuleLaw(cfg, j, gains_for(cfg), None) for j in cfg.joint_names]

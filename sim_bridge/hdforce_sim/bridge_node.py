@@ -4,7 +4,7 @@ The node is thin: message <-> numpy conversion and scheduling only; all physics 
 ``Physics``. It can run in-process (the constructor takes the Config, the mode and an rclpy
 context) or as the console script ``hdforce-sim-bridge`` (:mod:`hdforce_sim.bridge_main`).
 
-Topics (DESIGN §2; names from :mod:`hdforce.nodes.common`)
+Topics (docs/design.md §2; names from :mod:`hdforce.ros_common`)
 ----------------------------------------------------------
 Per joint module ``<joint>``:
 
@@ -81,7 +81,7 @@ A command is rejected (logged at most once per 2 s per joint and reason, counted
 ``rejected_<reason>``) when its ``name`` is not ``[<joint>]`` of its topic (``wrong_joint``),
 its ``effort`` does not hold exactly one value (``bad_length``), the value is NaN or infinite
 (``non_finite``), it lacks the valid tag of the run's link key when the bridge has one
-(``unauthenticated``; :mod:`hdforce.nodes.publisher_pinning`), or its stamp is stale
+(``unauthenticated``; :mod:`hdforce.link_auth`), or its stamp is stale
 (lockstep: not the awaited sample's, nor a repeat of an answer already received; real time:
 older than the command held, hence never older than the one applied last) or in real time
 newer than the latest sample (``future``). Accepted efforts saturate at the module's
@@ -116,10 +116,10 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from hdforce import ros_common as common
 from hdforce.config import Config, load_config
 from hdforce.errors import ConfigError, SimulationError
-from hdforce.nodes import common
-from hdforce.nodes.publisher_pinning import BOUND_QOS, LinkAuth, drain, read_key_file
+from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
 from hdforce_sim.physics import Physics
 
 MODES = ("lockstep", "realtime")

@@ -10,7 +10,7 @@ deterministic: the same samples give bit-identical commands.
 
 Two laws share this class (``controller.law``):
 
-``project`` (default; DESIGN §6, ``docs/paper_mapping.md``)
+``project`` (default; docs/design.md §6, ``docs/paper_mapping.md``)
     motion in error coordinates ``x = [∫e, e, ė]`` (e = q - q_d) with q̈_d feedforward:
     ``a = q̈_d + v``, ``v = C_c x_c + D_c x``; link torque
     ``u = (a - f̂ - ĥ - ω̂) / ĝ - τ_d + z_τ`` with the feedforward ``τ_d = J_Φ,i f_d`` and the
@@ -38,10 +38,10 @@ from numpy.typing import NDArray
 
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
+from hdforce.constraints import make_constraint
 from hdforce.dynamics import ChainDynamics
 from hdforce.estimator import TorqueEstimator
 from hdforce.gains import Gains
-from hdforce.kinematics import ConstraintFunction
 from hdforce.rbf import RbfCompensator
 from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
 from hdforce.velocity_observer import VelocityObserver
@@ -232,7 +232,7 @@ class JointModuleLaw:
         self.estimator = TorqueEstimator(mod, ctrl.estimator)
         self.reference = TaskReference(config)
         self.nominal = LocalNominalModel(config, joint)
-        self.constraint = ConstraintFunction(config.constraint, config.nominal)
+        self.constraint = make_constraint(config.constraint, config.nominal)
         self.baseline = baseline
         self.baseline_index = baseline.index(joint) if baseline is not None else -1
         self.force_control = baseline is not None and self.constraint.active
@@ -273,7 +273,6 @@ class JointModuleLaw:
         self._Bd_l: list[list[float]] = self._Bd.tolist()
         # State, allocated once.
         self.x_c = np.zeros(self.nc)
-        self._x = np.zeros(3)
         self.e_int = 0.0
         self.z_tau = 0.0
         self.last_motor_torque = 0.0
@@ -282,7 +281,7 @@ class JointModuleLaw:
 
     # ------------------------------------------------------------------------------------
 
-    def reset(self, sample: ModuleSample | None = None) -> None:
+    def reset(self) -> None:
         """Clear every state: controller, integrals, RBF weights, estimator."""
         self.x_c[:] = 0.0
         self.e_int = 0.0
@@ -407,9 +406,6 @@ class JointModuleLaw:
             for j in range(self.nc):
                 acc += Ar[j] * x_c[j]
             xc_new[r] = acc
-        self._x[0] = e_int
-        self._x[1] = e
-        self._x[2] = e_dot
         self.e_int = e_int + e * dt
         if self.force_control and not saturated:
             self.z_tau += self.k_tau * e_tau * dt

@@ -45,7 +45,7 @@ class RunRecord:
     link_velocity : (k, n) array, optional
         True module velocities (rad/s).
     drive_parts : (k, n, 6) array, optional
-        The simulator's drive breakdown per joint (``hdforce.nodes.common.DRIVE_PARTS``):
+        The simulator's drive breakdown per joint (``hdforce.ros_common.DRIVE_PARTS``):
         spring, hysteresis and damping torque (N·m), kinematic error (rad), true motor and
         link angle (rad).
     """

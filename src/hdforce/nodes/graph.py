@@ -26,13 +26,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
-from hdforce.control_law import ModuleTelemetry
 from hdforce.errors import HdforceError
 from hdforce.evaluation import RunRecord
-from hdforce.nodes.common import NS_PER_S, ensure_local_discovery
+from hdforce.ros_common import NS_PER_S, ensure_local_discovery
 
 
 class RunError(HdforceError):
@@ -79,7 +79,7 @@ class RunOptions:
         simulation time (s) at which this runner sends it SIGKILL. Across processes only.
     link_auth : bool
         Bind the modules and the bridge to each other with a fresh per-run link key
-        (:mod:`hdforce.nodes.publisher_pinning`); False runs them unauthenticated (the
+        (:mod:`hdforce.link_auth`); False runs them unauthenticated (the
         behaviour before; experiments). Set by the runner: ``link_key_file`` (the file, removed
         at the end of the run).
     """
@@ -191,35 +191,23 @@ def child_env() -> dict[str, str]:
 
 
 class _Progress:
+    """Simulated seconds of the run as a tqdm bar on stderr (refreshed every 0.1 s on a
+    terminal, every 5 s in a log)."""
+
     def __init__(self, total: float, enabled: bool) -> None:
-        self.total = total
-        self.enabled = enabled and total > 0
-        self.tty = sys.stderr.isatty()
-        self.last = -1.0
-        self.last_wall = 0.0
+        self.bar: tqdm[Any] | None = None
+        if enabled and total > 0:
+            self.bar = tqdm(total=total, unit="s", file=sys.stderr,
+                            mininterval=0.1 if sys.stderr.isatty() else 5.0,
+                            bar_format="{l_bar}{bar}| {n:.2f}/{total:g} s [{elapsed}<{remaining}]")
 
     def update(self, t: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if self.tty:
-            if now - self.last_wall < 0.1:
-                return
-            frac = min(1.0, max(0.0, t / self.total))
-            bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
-            sys.stderr.write(f"\r[{bar}] {t:6.2f}/{self.total:g} s")
-            sys.stderr.flush()
-        elif now - self.last_wall >= 5.0:
-            sys.stderr.write(f"  ... {t:6.2f}/{self.total:g} s simulated\n")
-            sys.stderr.flush()
-        else:
-            return
-        self.last_wall = now
+        if self.bar is not None:
+            self.bar.update(min(t, self.bar.total) - self.bar.n)
 
     def done(self) -> None:
-        if self.enabled and self.tty:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _module_args(opts: RunOptions, joint: str) -> list[str]:
@@ -287,7 +275,7 @@ def run_graph(opts: RunOptions) -> RunResult:
         import dataclasses
         import tempfile
 
-        from hdforce.nodes.publisher_pinning import new_key, write_key_file
+        from hdforce.link_auth import new_key, write_key_file
 
         key_dir = tempfile.mkdtemp(prefix="hdforce-key-")   # 0700
         opts = dataclasses.replace(opts, link_key_file=write_key_file(
@@ -340,8 +328,8 @@ def run_graph(opts: RunOptions) -> RunResult:
                      *_module_args(opts, j)], env=env, stdout=out, stderr=subprocess.STDOUT)))
             # The modules' command and telemetry writers must be known to the monitor before
             # the first sample, or the bag misses the first answers.
-            from hdforce.nodes.common import effort_command_topic
             from hdforce.nodes.joint_module import telemetry_topic
+            from hdforce.ros_common import effort_command_topic
 
             wanted = [t for j in names for t in (effort_command_topic(j), telemetry_topic(j))]
             deadline = time.monotonic() + opts.startup_timeout
@@ -551,5 +539,3 @@ def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None 
     os.replace(tmp, path)
     return path
 
-
-TELEMETRY_FIELDS = ModuleTelemetry.field_names()

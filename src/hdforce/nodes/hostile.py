@@ -34,7 +34,7 @@ PERIOD_NS = 1_000_000
 def _malformed(rng: random.Random, joint: str, now_ns: int) -> Any:
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes.common import set_stamp
+    from hdforce.ros_common import set_stamp
 
     msg = JointState()
     kind = rng.randrange(7)
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                         "possible)")
     args = p.parse_args(argv)
 
-    from hdforce.nodes.common import ensure_local_discovery
+    from hdforce.ros_common import ensure_local_discovery
 
     ensure_local_discovery()
     import rclpy
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from hdforce.nodes import common
+    from hdforce import ros_common as common
 
     stop = {"flag": False}
 

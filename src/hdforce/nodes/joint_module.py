@@ -22,7 +22,7 @@ so in its log, and the law's state is not touched.
 
 Link key: with the parameter ``link_key_file`` (the run's key), an encoder message without the
 bridge's valid tag is rejected and counted (``unauthenticated``) before it touches any state,
-and every command is tagged (:mod:`hdforce.nodes.publisher_pinning`). The encoder
+and every command is tagged (:mod:`hdforce.link_auth`). The encoder
 subscriptions keep 1000 messages and each callback drains its queue, so a foreign flood cannot
 evict the real sample.
 
@@ -47,9 +47,11 @@ from sensor_msgs.msg import JointState
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config, load_config
 from hdforce.control_law import JointModuleLaw, ModuleCommand, ModuleSample, ModuleTelemetry
+from hdforce.controller_gains import gains_for
 from hdforce.errors import HdforceError
-from hdforce.gains import gains_for, load_gains
-from hdforce.nodes.common import (
+from hdforce.gains import load_gains
+from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
+from hdforce.ros_common import (
     CONTROL_QOS,
     NS_PER_S,
     QUIET_PUBLISHER,
@@ -62,7 +64,6 @@ from hdforce.nodes.common import (
     set_stamp,
     stamp_ns,
 )
-from hdforce.nodes.publisher_pinning import BOUND_QOS, LinkAuth, drain, read_key_file
 
 
 def telemetry_topic(joint: str) -> str:

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from hdforce.errors import HdforceError
-from hdforce.nodes.common import reliable_qos
+from hdforce.ros_common import reliable_qos
 
 #: Key length (bytes) of a run's link key.
 KEY_BYTES = 32
