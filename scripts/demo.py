@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""The demo (`make demo`): configuration a of the paper, across processes, lockstep, 20 s.
+"""The demo (`make demo`): configuration a of the paper on the realistic plant, across processes,
+lockstep, 20 s.
 
 Runs ``hdforce run --config config/config_a.yaml --duration 20 --out runs/demo_config_a``: the
 free-space baseline of eq. 15 (cached after the first time), then the constrained run with the
