@@ -33,8 +33,9 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="hdforce-hostile-"))
     os.environ.setdefault("HDFORCE_CACHE_DIR", str(tmp / "cache"))
     from hdforce.config import load_config
+    from hdforce.controller_gains import gains_for
     from hdforce.evaluation import compute_metrics
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
     cfg = load_config("config/config_a.yaml").with_overrides(

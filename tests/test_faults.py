@@ -39,7 +39,8 @@ def short_config(tmp_path: Path, command_timeout: float = 3.0) -> Config:
 
 
 def prepare(cfg: Config, tmp_path: Path) -> tuple[Path, Path]:
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.controller_gains import gains_for
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import ensure_baseline
 
     gains = tmp_path / "gains.yaml"

@@ -31,7 +31,8 @@ WINDOW = (1.0, DURATION)
 def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     import os
 
-    from hdforce.gains import gains_for, save_gains
+    from hdforce.controller_gains import gains_for
+    from hdforce.gains import save_gains
     from hdforce.nodes.graph import ensure_baseline
 
     tmp = tmp_path_factory.mktemp("hostile")
