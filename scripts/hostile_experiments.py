@@ -38,7 +38,7 @@ def main() -> int:
     from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
-    cfg = load_config("config/config_a.yaml").with_overrides(
+    cfg = load_config("config/ideal/config_a.yaml").with_overrides(
         {"task": {"smooth_start": 0.5}, "simulation": {"command_timeout": 10.0}})
     cfg = cfg.save(tmp / "config_a.yaml")
     gains = tmp / "gains.yaml"

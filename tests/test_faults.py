@@ -32,8 +32,9 @@ def _private_cache(_module_cache: Path, monkeypatch: pytest.MonkeyPatch) -> None
 
 
 def short_config(tmp_path: Path, command_timeout: float = 3.0) -> Config:
-    """Config a with a 0.5 s smooth start and a command timeout of a few wall seconds."""
-    cfg = load_config("config/config_a.yaml").with_overrides(
+    """The ideal config a (the fault handling, not the plant, is under test) with a 0.5 s smooth
+    start and a command timeout of a few wall seconds."""
+    cfg = load_config("config/ideal/config_a.yaml").with_overrides(
         {"task": {"smooth_start": 0.5}, "simulation": {"command_timeout": command_timeout}})
     return cfg.save(tmp_path / "config_a.yaml")
 

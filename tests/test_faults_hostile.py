@@ -39,7 +39,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     old = os.environ.get("HDFORCE_CACHE_DIR")
     os.environ["HDFORCE_CACHE_DIR"] = str(tmp / "cache")
     try:
-        cfg = load_config("config/config_a.yaml").with_overrides(
+        cfg = load_config("config/ideal/config_a.yaml").with_overrides(
             {"task": {"smooth_start": 0.5}, "simulation": {"command_timeout": 10.0}})
         cfg = cfg.save(tmp / "config_a.yaml")
         gains = tmp / "gains.yaml"
