@@ -34,7 +34,9 @@ from hdforce.errors import HdforceError
 CONFIG = "config/config_a.yaml"
 KEY = bytes(range(32))
 
-FUZZ = settings(max_examples=150, deadline=None,
+# derandomize: CI runs the same examples every time (a failure reproduces; a random draw
+# found that `hdforce report` exited 1 on a byte-flipped message, fixed in bag_cmd).
+FUZZ = settings(max_examples=150, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
                                        HealthCheck.too_slow])
 
@@ -303,7 +305,7 @@ def test_fuzz_bag_truncations_and_byte_flips(run_bag: Path, tmp_path_factory: An
     # report draws the figures (seconds per example): fewer examples there
     examples = 6 if ("report",) in commands else 15
 
-    @settings(max_examples=examples, deadline=None,
+    @settings(max_examples=examples, deadline=None, derandomize=True,
               suppress_health_check=[HealthCheck.function_scoped_fixture,
                                      HealthCheck.too_slow])
     @given(data=st.data())

@@ -271,7 +271,11 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
         present = [t for t in wanted if t in bag.topics]
         bag.check_types(present)
         for topic, ts, data in bag.messages(present):
-            streams.feed(topic, data, ts)
+            try:
+                streams.feed(topic, data, ts)
+            except Exception as exc:  # rclpy raises RCLError / RuntimeError on bad CDR
+                raise BagError(f"{bag_path}: corrupt message on {topic} at {ts} ns: "
+                               f"{type(exc).__name__}") from None
         record = streams.record()
         if record.time.size == 0:
             raise BagError(f"{bag_path}: no ground-truth sample in the bag")
