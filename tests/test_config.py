@@ -4,6 +4,7 @@ input fails with one line naming the file, the key and the problem."""
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +12,15 @@ import pytest
 import yaml
 
 from hdforce.cli import main as hdforce
-from hdforce.config import load_config, parse_config
+from hdforce.config import (
+    EstimatorParams,
+    SimulationParams,
+    SynthesisParams,
+    VelocityObserverParams,
+    load_config,
+    parse_config,
+)
+from hdforce.config.schema import render
 from hdforce.errors import ConfigError
 
 A = "config/config_a.yaml"
@@ -76,6 +85,35 @@ def _set(raw: dict[str, Any], path: list[Any], value: Any) -> dict[str, Any]:
     (["controller", "law"], "pid", "controller.law", "one of"),
     (["plant", "modules", 0, "gear_ratio"], 10**400, "plant.modules[0].gear_ratio",
      "must be finite"),
+    (["plant", "modules", 0, "encoders", "link_bits"], 41, "plant.modules[0].encoders.link_bits",
+     "must be <= 40, got 41"),
+    (["plant", "modules", 0, "encoders", "link_bits"], 2.0,
+     "plant.modules[0].encoders.link_bits", "must be an integer"),
+    (["plant", "modules", 0, "encoders", "publish_velocity"], "yes",
+     "plant.modules[0].encoders.publish_velocity", "must be true or false"),
+    (["plant", "modules", 1, "harmonic_drive"], [1, 2], "plant.modules[1].harmonic_drive",
+     "must be a mapping"),
+    (["plant", "modules", 0, "transmission", "kinematic_error"], [{"order": 1, "amplitude": 0}] * 5,
+     "plant.modules[0].transmission.kinematic_error", "at most 4 harmonics"),
+    (["plant", "modules", 0, "transmission", "catalog"],
+     {"K1": 1.0, "K2": 1.0, "K3": 1.0, "T1": 2.0, "T2": 1.0},
+     "plant.modules[0].transmission.catalog.T2", "must be > T1"),
+    (["plant", "gravity"], [0.0], "plant.gravity", "must be a list of 2 numbers"),
+    (["nominal", "joint1", "transmission"], {}, "nominal.joint1.transmission", "is plant only"),
+    (["nominal", "joint1", "gear_ratio"], 0.5, "nominal(merged).modules[0].gear_ratio",
+     "must be > 1"),
+    (["task", "force", "type"], "on_constraint", "task.force.type", "one of"),
+    (["task", "references", "joint1", "value"], 1.0, "task.references.joint1.value",
+     "unknown key"),
+    (["simulation", "seed"], -1, "simulation.seed", "must be >= 0"),
+    (["controller", "rate_hz"], 1000.0, "controller.rate_hz",
+     "the control rate is 1 / simulation.control_period"),
+    (["controller", "rbf", "h", "centers"], [[0, 0, 0]], "controller.rbf.h.centers",
+     "must be a list of 7 centers"),
+    (["controller", "gains_file"], "", "controller.gains_file", "non-empty string or null"),
+    (["controller", "estimator", "saturation_fraction"], 1.0,
+     "controller.estimator.saturation_fraction", "must be < 1"),
+    (["colour"], "red", "colour", "unknown key"),
 ])
 def test_bad_values_name_the_file_and_key(path: list[Any], value: Any, key: str,
                                           problem: str) -> None:
@@ -131,3 +169,28 @@ def test_bad_durations_and_windows_exit_2(argv: list[str],
     assert hdforce(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("hdforce: error: --")
+
+
+def test_defaults_are_the_dataclasses_defaults() -> None:
+    """Sections left out of a file take their dataclasses' defaults (written once, there)."""
+    raw = _raw()
+    del raw["simulation"], raw["controller"]
+    cfg = parse_config(raw, "cfg.yaml")
+    assert cfg.simulation == SimulationParams()
+    assert cfg.controller.velocity_observer == VelocityObserverParams()
+    assert cfg.controller.synthesis == SynthesisParams()
+    assert cfg.controller.estimator == EstimatorParams()
+    assert cfg.controller.law == "project" and cfg.controller.gains_file is None
+    assert len(cfg.controller.rbf.f.centers) == 7 and cfg.controller.rbf.sigma == 0.01
+
+
+def test_committed_json_schema_is_current() -> None:
+    """docs/config.schema.json is what ``python -m hdforce.config.schema`` writes."""
+    committed = Path("docs/config.schema.json").read_text()
+    assert committed == render(), "regenerate: python -m hdforce.config.schema " \
+                                  "docs/config.schema.json"
+    schema = json.loads(committed)
+    assert set(schema["properties"]) == set(load_config(A).raw)
+    module = schema["$defs"]["ModuleParams"]
+    assert module["properties"]["gear_ratio"]["exclusiveMinimum"] == 1
+    assert module["additionalProperties"] is False

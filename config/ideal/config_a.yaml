@@ -63,4 +63,3 @@ simulation:
 
 controller:
   law: project
-  rate_hz: 1000.0

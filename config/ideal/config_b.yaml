@@ -62,4 +62,3 @@ simulation:
 
 controller:
   law: project
-  rate_hz: 1000.0

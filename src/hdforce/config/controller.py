@@ -1,0 +1,268 @@
+"""The controller's schema: every joint module's local law (see :mod:`hdforce.config.robot`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated, Any, ClassVar, Literal
+
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic import ConfigDict
+
+from hdforce.config._schema import BOOL, FORBID, INT, NULLABLE_LIST, NUM, OPT_STR, STR, Number
+
+Positive = Annotated[float, Gt(0), NUM]
+NonNegative = Annotated[float, Ge(0), NUM]
+
+
+@dataclass(frozen=True)
+class SynthesisParams:
+    """LMI synthesis settings (section 4.2, eqs. 53-60).
+
+    Attributes
+    ----------
+    plant : {"position_integral", "paper_literal"}
+        ``position_integral``: the project's augmented plant with the integral of the position
+        error only (3 states); ``paper_literal``: eq. 26 as printed (infeasible, docs/design.md §6).
+    disc_center, disc_radius : float
+        Pole region D(q, r): the disc centred at -disc_center with radius disc_radius (1/s).
+    weight_integral, weight_position, weight_velocity : float
+        Performance-output weights on the error states.
+    weight_control : float
+        Performance-output weight on the control (acceleration) input. The default 0.01 gives
+        a stable controller (A_c); 0.1 gave an A_c eigenvalue at +0.29 1/s, which drifts along
+        the constraint normal (see hdforce.lmi._check_controller_stable).
+    noise_weight : float
+        Measurement-noise weight (regularizes the output-feedback problem).
+    gamma_margin : float
+        Re-solve at ``gamma_margin * gamma_min`` with a conditioning objective (>= 1).
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    plant: Annotated[Literal["position_integral", "paper_literal"], STR] = "position_integral"
+    disc_center: Positive = 15.0
+    disc_radius: Positive = 12.0
+    weight_integral: NonNegative = 1.0
+    weight_position: NonNegative = 1.0
+    weight_velocity: NonNegative = 0.0
+    weight_control: Positive = 0.01
+    noise_weight: Positive = 0.01
+    gamma_margin: Annotated[float, Ge(1), NUM] = 1.05
+
+
+@dataclass(frozen=True)
+class RbfNetParams:
+    """One Gaussian RBF network (eq. 28).
+
+    Attributes
+    ----------
+    centers : tuple of tuple of float
+        ``neurons`` centers, each of the network's input dimension.
+    width : float
+        Common width b_j.
+    rate : float
+        Adaptation rate (eta of eqs. 41-43).
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    centers: tuple[tuple[Number, ...], ...]
+    width: Positive
+    rate: NonNegative
+
+
+@dataclass(frozen=True)
+class RbfParams:
+    """The three RBF compensators of section 4.1 and their safeguards.
+
+    Attributes
+    ----------
+    f, g, h : RbfNetParams
+        Networks for f̂_i(q_i, q̇_i), ĝ_i(q_i), ĥ_i(|x_ie|).
+    omega_rate : float
+        Rate lambda of the robust term (eq. 44).
+    sigma : float
+        σ-modification leakage (1/s) that keeps weights bounded.
+    weight_bound : float
+        Largest norm of any weight vector (projection).
+    omega_bound : float
+        Largest magnitude of ω̂ (rad/s²).
+    g_min_fraction, g_max_fraction : float
+        ĝ is kept in [g_min_fraction, g_max_fraction] times the nominal g.
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    f: RbfNetParams
+    g: RbfNetParams
+    h: RbfNetParams
+    omega_rate: NonNegative = 0.002
+    sigma: NonNegative = 0.01
+    weight_bound: Positive = 100.0
+    omega_bound: NonNegative = 10.0
+    g_min_fraction: Annotated[float, Gt(0), Le(1), NUM] = 0.5
+    g_max_fraction: Annotated[float, Ge(1), NUM] = 2.0
+
+
+@dataclass(frozen=True)
+class ForceLoopParams:
+    """The force loop of the project's law.
+
+    Attributes
+    ----------
+    integral_gain : float
+        Gain of the integral of the joint-torque error e_τ (1/s).
+    feedforward : bool
+        Feed forward -τ_d = -J_Φ,iᵀ f_d.
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    integral_gain: NonNegative = 50.0
+    feedforward: Annotated[bool, BOOL] = True
+
+
+@dataclass(frozen=True)
+class TransmissionLoopParams:
+    """The inner transmission-torque loop.
+
+    Attributes
+    ----------
+    torque_gain : float
+        Proportional gain on the joint-torque error (dimensionless).
+    damping : float
+        Damping of the deflection rate (N·m·s/rad, link side). The transmission mode (link-side
+        stiffness ~8,000 N·m/rad against the reflected rotor inertia) has no damping of its own;
+        with 0 the loop oscillated and diverged within 0.1 s at 1 kHz (measured).
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    torque_gain: NonNegative = 3.0
+    damping: NonNegative = 100.0
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """Torque estimation settings (section 2).
+
+    Attributes
+    ----------
+    wave_generator_torque : {"command", "consistent"}
+        ``command``: τ_g ≈ the motor command (as in the paper); ``consistent`` (default):
+        τ_g = τ_f / N solved together with τ_f. With the paper's choice the wave generator's
+        compliance (1/(N K_go) = 2.5 mrad per N·m at the motor) turns the rotor's inertial and
+        friction torque into ~20 N·m of link-torque error per N·m of motor torque; measured
+        in config a: 0.22 N max force error instead of 0.019 N (docs/paper_mapping.md).
+    saturation_fraction : float
+        The estimate saturates (and flags it) where the tan argument of eq. 14 reaches this
+        fraction of π/2.
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    wave_generator_torque: Annotated[Literal["command", "consistent"], STR] = "consistent"
+    saturation_fraction: Annotated[float, Gt(0), Lt(1), NUM] = 0.98
+
+
+@dataclass(frozen=True)
+class VelocityObserverParams:
+    """Each module's velocity estimate from its own encoder angles (encoders give angles only).
+
+    A second-order tracking observer per encoder (:mod:`hdforce.velocity_observer`): natural
+    frequency ``2π · bandwidth`` and the given damping ratio. Measured on the realistic config a
+    (8 s, in-process lockstep): 50 Hz let the transmission mode (~35 Hz) go unstable within
+    0.03 s; 150 Hz and 300 Hz gave the same force error (1.18 / 1.19 N rms), so the default is
+    150 Hz, the less noisy one.
+
+    Attributes
+    ----------
+    link_bandwidth : float
+        Link-side encoder observer (Hz).
+    motor_bandwidth : float
+        Motor-side encoder observer (Hz).
+    damping : float
+        Damping ratio of both observers.
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    link_bandwidth: Positive = 150.0
+    motor_bandwidth: Positive = 150.0
+    damping: Positive = 0.7
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Settings of every joint module's local law (all modules share them).
+
+    Attributes
+    ----------
+    law : {"project", "paper_literal"}
+        The control rate is ``1 / simulation.control_period`` (there is no separate rate
+        setting: ``controller.rate_hz`` was removed).
+    gains_file : str or None
+        Gains YAML written by ``hdforce gains``; None synthesizes at configure time.
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    rbf: RbfParams
+    law: Annotated[Literal["project", "paper_literal"], STR] = field(default="project",
+                                                                     kw_only=True)
+    synthesis: SynthesisParams = field(default_factory=SynthesisParams, kw_only=True)
+    force: ForceLoopParams = field(default_factory=ForceLoopParams, kw_only=True)
+    transmission: TransmissionLoopParams = field(default_factory=TransmissionLoopParams,
+                                                 kw_only=True)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams, kw_only=True)
+    gains_file: Annotated[str | None, OPT_STR] = field(default=None, kw_only=True)
+    velocity_observer: VelocityObserverParams = field(default_factory=VelocityObserverParams,
+                                                      kw_only=True)
+
+
+
+
+# The sections as written in a file: the RBF networks' centers default to an even grid whose size
+# is ``rbf.neurons`` (built at load), and each network has its own defaults.
+
+
+@dataclass(frozen=True)
+class RbfNetSection:
+    """``controller.rbf.f`` / ``.g`` as written: centers default to ``neurons`` points evenly
+    spread on [-SPAN, SPAN] in every input dimension (a list of ``neurons`` centers, each a list
+    of the network's input dimension; a number for a 1-D network)."""
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+    SPAN: ClassVar[float] = 2.0
+
+    centers: Annotated[list[Any] | None, NULLABLE_LIST] = None
+    width: Positive = 1.5
+    rate: NonNegative = 0.002
+
+
+@dataclass(frozen=True)
+class RbfHSection(RbfNetSection):
+    """``controller.rbf.h`` as written (its input |x_e| is small: a narrower grid)."""
+
+    SPAN: ClassVar[float] = 0.5
+
+    width: Positive = 0.5
+    rate: NonNegative = 0.0
+
+
+@dataclass(frozen=True)
+class RbfSection(RbfParams):
+    """``controller.rbf`` as written: :class:`RbfParams` with ``neurons`` and the networks'
+    sections."""
+
+    f: RbfNetSection = field(default_factory=RbfNetSection)  # type: ignore[assignment]
+    g: RbfNetSection = field(default_factory=RbfNetSection)  # type: ignore[assignment]
+    h: RbfHSection = field(default_factory=RbfHSection)  # type: ignore[assignment]
+    neurons: Annotated[int, Ge(1), Le(100), INT] = 7
+
+
+@dataclass(frozen=True)
+class ControllerSection(ControllerParams):
+    """The ``controller`` section as written (see :class:`RbfSection`)."""
+
+    rbf: RbfSection = field(default_factory=RbfSection)
