@@ -49,6 +49,8 @@ class ConfigFile:
 
     ``plant`` holds the true parameters the simulator uses; ``nominal`` per-module overrides
     (``nominal.<joint>.<key>``, and ``gravity``) that give the parameters controllers are told.
+    The top level of the JSON Schema and of the keys :func:`parse_config` accepts; it validates
+    the sections one by one (each with its own key prefix).
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
@@ -61,7 +63,6 @@ class ConfigFile:
     nominal: Annotated[dict[str, Any], MAP] | None = None
     simulation: SimulationParams = field(default_factory=SimulationParams)
     controller: ControllerSection = field(default_factory=ControllerSection)
-
 
 
 #: The top-level keys of a configuration file (:class:`ConfigFile`).
