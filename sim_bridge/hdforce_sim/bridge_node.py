@@ -1,61 +1,26 @@
 """The simulation bridge: one :class:`~hdforce_sim.physics.Physics` behind the topic contract.
 
-The node is thin: message <-> numpy conversion and scheduling only; all physics is in
-``Physics``. It can run in-process (the constructor takes the Config, the mode and an rclpy
-context) or as the console script ``hdforce-sim-bridge`` (:mod:`hdforce_sim.bridge_main`).
+The node is thin (message <-> numpy conversion and scheduling; the physics is ``Physics``); it
+runs in-process or as ``hdforce-sim-bridge`` (:mod:`hdforce_sim.bridge_main`).
 
 Topics (docs/design.md §2; names from :mod:`hdforce.ros_common`)
 ----------------------------------------------------------
-Per joint module ``<joint>``:
-
-``/<joint>/motor_encoder`` (sensor_msgs/JointState, published)
-    name = [joint], position = [motor angle] (rad, before the gear); velocity empty (a real
-    encoder gives angles; ``[rad/s]`` only with ``encoders.publish_velocity``); no effort.
-``/<joint>/link_encoder`` (sensor_msgs/JointState, published)
-    name = [joint], position = [link angle] (rad), velocity as above; no effort. The pair of
-    one sample carries the same ``header.stamp`` = simulation time of the sample.
-``/<joint>/effort_command`` (sensor_msgs/JointState, subscribed)
-    name = [joint], effort = [motor torque] (N·m, motor side), stamp = the stamp of the sample it
-    answers.
-
-Simulation-wide (published; for the recorder and the report, never for controllers):
-
-``/clock`` (rosgraph_msgs/Clock)
-    Simulation time of every published sample.
-``/sim/joint_truth`` (sensor_msgs/JointState)
-    name = joints, position = true module angles (rad), velocity (rad/s), effort = true
-    transmitted joint torques (N·m, link side).
-``/sim/drive_truth`` (sensor_msgs/JointState)
-    position = true harmonic-drive deflection (rad, link side, kinematic error included),
-    effort = the applied (saturated) motor torques (N·m, motor side).
-``/sim/drive_parts`` (sensor_msgs/JointState)
-    The transmitted torque's causes, per joint: name = ``<joint>/<part>`` for the parts
-    ``spring_torque``, ``hysteresis_torque``, ``damping_torque`` (N·m, link side),
-    ``kinematic_error`` (rad), ``motor_angle`` (rad, true), ``link_angle`` (rad, true), in
-    ``position``.
-``/sim/constraint_torque`` (sensor_msgs/JointState)
-    effort = τ_c = J_Φᵀ f in module coordinates (N·m).
-``/sim/constraint_force`` (geometry_msgs/Vector3Stamped)
-    x = the scalar constraint force f (N); y = z = 0. 0 in free space.
-``/sim/contact_force`` (geometry_msgs/WrenchStamped)
-    force.x, force.y = Cartesian force of the environment on the end effector (N).
-``/sim/end_effector`` (geometry_msgs/PointStamped)
-    end-effector position (m).
-``/sim/status`` (diagnostic_msgs/DiagnosticArray)
-    One status ``hdforce_sim_bridge`` whose values are the counters (every 0.5 s wall and at the
-    end); level WARN once a command was rejected or a module is in the safe state.
-
-All ground-truth messages of a sample carry the sample's stamp; they are published only when
-the parameter ``publish_ground_truth`` is true (the status always is).
+Per joint module ``<joint>`` it publishes ``/<joint>/motor_encoder`` and
+``/<joint>/link_encoder`` (JointState: the angle in ``position``, no effort, no velocity unless
+``encoders.publish_velocity``; one ``header.stamp`` per sample) and takes
+``/<joint>/effort_command`` (``effort[0]``, stamped with the sample it answers). For evaluation
+only: ``/clock`` and the ground truth ``/sim/*`` (joint and
+drive truth, torque parts, constraint torque and force, contact force, end effector; stamped
+with the sample, when ``publish_ground_truth``) and ``/sim/status`` (the counters every 0.5 s,
+WARN after a rejection or a brake). Fields: docs/design.md §2 and :mod:`hdforce.ros_common`.
 
 Modes
 -----
 ``lockstep`` (deterministic)
     Publish sample k (+ ``/clock`` + ground truth), wait - spinning, never blocking a callback -
     until every module's command stamped k has arrived, apply them, step the physics one control
-    period to k+1, publish sample k+1. A subscriber may not be matched yet at the start, so the
-    current sample is republished every 50 ms while waiting; modules must answer a repeated stamp
-    with the same command (the second answer is counted as a duplicate and ignored).
+    period to k+1. The current sample is republished every 50 ms while waiting (a subscriber may
+    not be matched yet); a repeated stamp gets the same answer, counted as a duplicate.
 ``realtime``
     A wall-clock timer steps the physics at the control period (catching up at most 10 periods
     per tick; further lag is dropped and counted as ``overruns``) and applies the latest command
@@ -85,17 +50,14 @@ its ``effort`` does not hold exactly one value (``bad_length``), the value is Na
 (lockstep: not the awaited sample's, nor a repeat of an answer already received; real time:
 older than the command held, hence never older than the one applied last) or in real time
 newer than the latest sample (``future``). Accepted efforts saturate at the module's
-configured ``motor_torque_limit`` (counted in ``saturated``).
-The run goes on.
+``motor_torque_limit`` (counted in ``saturated``). The run goes on.
 
 Parameters
 ----------
 ``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
-(wall s; default from ``simulation.command_timeout``), ``startup_timeout`` (wall s),
-``publish_ground_truth`` (bool), ``config`` (path; used when no Config is given to the
-constructor), ``link_key_file`` (the run's link key; empty: no authentication),
-``physics_dt`` and ``control_period`` (s; 0 = from the configuration's ``simulation``
-section).
+and ``startup_timeout`` (wall s), ``publish_ground_truth``, ``config`` (path, when no Config is
+given), ``link_key_file`` (empty: no authentication), ``physics_dt``, ``control_period`` (s; 0 =
+from the configuration).
 """
 
 from __future__ import annotations
