@@ -42,6 +42,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hdforce.run_cmd:RUN", "run the task on the distributed node graph"),
     "calibrate": ("hdforce.run_cmd:CALIBRATE",
                   "record the free-space baseline of eq. 15 (cached)"),
+    "identify": ("hdforce.identify_cmd:IDENTIFY",
+                 "identify each module's harmonic drive from its own data (self-calibration)"),
     "record": ("hdforce.bag_cmd:RECORD", "record topics of the running graph to a bag"),
     "replay": ("hdforce.bag_cmd:REPLAY", "replay a bag, or re-drive one joint module from it"),
     "report": ("hdforce.bag_cmd:REPORT", "metrics.json and figures of a run, from its bag"),

@@ -229,7 +229,7 @@ class JointModuleLaw:
         self.motor_coulomb = mod.friction.motor_coulomb
         self.motor_v_scale = mod.friction.coulomb_velocity_scale * mod.gear_ratio
         self.torque_limit = mod.motor_torque_limit
-        self.estimator = TorqueEstimator(mod, ctrl.estimator)
+        self.estimator = TorqueEstimator(mod, ctrl.estimator, config.simulation.control_period)
         self.reference = TaskReference(config)
         self.nominal = LocalNominalModel(config, joint)
         self.constraint = make_constraint(config.constraint, config.nominal)

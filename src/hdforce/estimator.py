@@ -29,6 +29,18 @@ with ``dtheta_g`` the wave-generator torsion of eq. 12
     ``tau_g = tau_f / N`` solved together with ``tau_f``, i.e. the exact inverse of eq. 13
     (:meth:`~hdforce.harmonic_drive.Compliance.torque_from_deflection`). Ignores the command.
 
+Calibration (``hdforce identify``, :mod:`hdforce.identification`). A calibrated module also
+knows its unit's kinematic error and hysteresis (``nominal.<joint>.harmonic_drive``):
+
+    delta = theta_m / N + ke(theta_m) - q,   ke(θ) = Σ a_h sin(h θ + p_h)      (rad, link side)
+    tau   = tau_spring(delta) + z
+
+where ``z`` is the Dahl element ``ż = σ (δ̇_f - |δ̇_f| z / τ_h)`` driven by the deflection
+``delta_f + ke`` with ``delta_f`` the measured ``theta_m / N - q`` through a causal first-order
+low-pass at ``EstimatorParams.hysteresis_filter_hz`` (each noisy encoder step would otherwise
+be a reversal of the element), integrated exactly per sample
+(:func:`hdforce.identification.dahl_response` is the same recursion, vectorized).
+
 Saturation near tan's pole. The flexspline law's torque goes to infinity as the tan argument
 goes to ±π/2. The estimate is clipped where the argument reaches
 ``saturation_fraction · π/2``, i.e. at ``|tau_f| = tau_sat = tan(saturation_fraction·π/2)/C_f``
@@ -93,7 +105,11 @@ class TorqueEstimator:
     module : ModuleParams
         The module's *nominal* parameters (gear ratio, harmonic-drive compliance).
     params : EstimatorParams
-        ``wave_generator_torque`` ("command" | "consistent") and ``saturation_fraction``.
+        ``wave_generator_torque`` ("command" | "consistent"), ``saturation_fraction`` and the
+        hysteresis element's filter.
+    period : float, optional
+        Sample period (s) of the calls to :meth:`estimate`; required when the module's
+        nominal drive has a hysteresis element.
 
     Attributes
     ----------
@@ -105,7 +121,8 @@ class TorqueEstimator:
         Number of invalid / saturated estimates since the last :meth:`reset`.
     """
 
-    def __init__(self, module: ModuleParams, params: EstimatorParams) -> None:
+    def __init__(self, module: ModuleParams, params: EstimatorParams,
+                 period: float | None = None) -> None:
         if not 0.0 < params.saturation_fraction < 1.0:
             raise ValueError(f"saturation_fraction must be in (0, 1), got "
                              f"{params.saturation_fraction}")
@@ -126,13 +143,58 @@ class TorqueEstimator:
         self._last_delta = 0.0
         self.invalid_count = 0
         self.saturated_count = 0
+        # calibration: kinematic error (order, amplitude, phase) and the Dahl element
+        self._ke = tuple((float(h.order), float(h.amplitude), float(h.phase))
+                         for h in hd.kinematic_error)
+        self._hys_torque = float(hd.hysteresis.torque)
+        self._hys_rate = 0.0
+        self._hys_alpha = 0.0
+        if self._hys_torque > 0.0:
+            if period is None or not period > 0.0:
+                raise ValueError("a hysteresis element needs the sample period")
+            self._hys_rate = float(hd.hysteresis.stiffness) / self._hys_torque
+            self._hys_alpha = math.exp(-2.0 * math.pi * params.hysteresis_filter_hz * period)
+        self._delta_f = math.nan
+        self._hys_in = math.nan
+        self._z = 0.0
 
     def reset(self) -> None:
-        """Forget the held estimate and the counters."""
+        """Forget the held estimate, the hysteresis state and the counters."""
         self._last_tau = 0.0
         self._last_delta = 0.0
         self.invalid_count = 0
         self.saturated_count = 0
+        self._delta_f = math.nan
+        self._hys_in = math.nan
+        self._z = 0.0
+
+    @property
+    def hysteresis_torque(self) -> float:
+        """The Dahl element's present torque z (N·m); 0 without one."""
+        return self._z
+
+    def kinematic_error(self, motor_angle: float) -> float:
+        """The calibrated kinematic error ke(theta_m) (rad, link side); 0 without one."""
+        ke = 0.0
+        for order, amp, phase in self._ke:
+            ke += amp * math.sin(order * motor_angle + phase)
+        return ke
+
+    def _hysteresis(self, delta_meas: float, ke: float) -> float:
+        """One exact Dahl step on the filtered deflection; the element's torque (N·m)."""
+        if math.isnan(self._delta_f):
+            self._delta_f = delta_meas
+        else:
+            a = self._hys_alpha
+            self._delta_f = a * self._delta_f + (1.0 - a) * delta_meas
+        x = self._delta_f + ke
+        if not math.isnan(self._hys_in):
+            step = x - self._hys_in
+            if step != 0.0:
+                target = math.copysign(self._hys_torque, step)
+                self._z = target + (self._z - target) * math.exp(-self._hys_rate * abs(step))
+        self._hys_in = x
+        return self._z
 
     def deflection(self, motor_angle: float, link_angle: float) -> float:
         """Link-side deflection ``theta_m / N - q`` (rad), eq. 5 in the project's convention."""
@@ -177,6 +239,14 @@ class TorqueEstimator:
         if bad:
             self.invalid_count += 1
             return TorqueEstimate(self._last_tau, self._last_delta, False, True)
+        z = 0.0
+        if self._ke:
+            ke = self.kinematic_error(motor_angle)
+            if self._hys_torque > 0.0:
+                z = self._hysteresis(delta, ke)
+            delta += ke
+        elif self._hys_torque > 0.0:
+            z = self._hysteresis(delta, 0.0)
         if self.mode == "command":
             # eq. 14 corrected: tau_f = (1/C_f) tan(C_f K_fo (delta - dtheta_g(tau_g)/N))
             arg = self._CfKfo * (delta - self.compliance.wave_generator_torsion(
@@ -196,6 +266,7 @@ class TorqueEstimator:
                 tau = self.compliance.torque_from_deflection(delta)
         if saturated:
             self.saturated_count += 1
+        tau += z
         self._last_tau = tau
         self._last_delta = delta
         return TorqueEstimate(tau, delta, saturated, False)

@@ -168,14 +168,18 @@ TORQUE_ERROR_CAUSES: tuple[str, ...] = ("encoders", "kinematic_error", "complian
 def torque_error_causes(config: Config, record: RunRecord) -> dict[str, FloatArray] | None:
     """The torque-estimate error τ̂ - τ split into its causes, (k, n) each (N·m).
 
-    With f̂ the controllers' eq. 14 (``config.nominal``) as a function of the deflection seen by
-    the encoders ``θ_m/N - q``, the true deflection ``δ = θ_m/N + ke - q``, the plant's spring
-    torque τ_s, hysteresis torque z and damping torque τ_d (τ = τ_s + z + τ_d):
+    With f̂ the controllers' whole estimator (``config.nominal``, including a calibrated
+    kinematic error ke_c and hysteresis element) run on the *true* angles, g its spring alone
+    (eq. 14) as a function of a deflection, the true deflection ``δ = θ_m/N + ke - q``, the
+    plant's spring torque τ_s, hysteresis torque z and damping torque τ_d
+    (τ = τ_s + z + τ_d):
 
-    * ``encoders``: τ̂ - f̂(θ_m/N - q) at the true angles (quantization and noise);
-    * ``kinematic_error``: f̂(δ - ke) - f̂(δ);
-    * ``compliance_model``: f̂(δ) - τ_s (the told law vs the drive's spring);
-    * ``hysteresis``: -z; ``damping``: -τ_d.
+    * ``encoders``: τ̂ - f̂(true angles) (quantization and noise);
+    * ``kinematic_error``: g(θ_m/N + ke_c - q) - g(δ) (the kinematic error the estimator
+      does not know: all of it without a calibration);
+    * ``compliance_model``: g(δ) - τ_s (the told law vs the drive's spring);
+    * ``hysteresis``: ẑ - z, ẑ = f̂ - g(θ_m/N + ke_c - q) the estimator's hysteresis element
+      (0 without a calibration); ``damping``: -τ_d.
 
     They add up to τ̂ - τ exactly (in ``estimator.wave_generator_torque: command`` mode f̂ is
     evaluated with a zero command, so ``encoders`` then also holds the command's share). None
@@ -184,22 +188,32 @@ def torque_error_causes(config: Config, record: RunRecord) -> dict[str, FloatArr
     parts = record.drive_parts
     if parts is None:
         return None
+    from dataclasses import replace
+
+    from hdforce.config import HysteresisParams
     from hdforce.estimator import TorqueEstimator
 
     k, n = record.tau_hat.shape
+    period = float(np.median(np.diff(record.time))) if k > 1 else \
+        config.simulation.control_period
     out = {name: np.full((k, n), math.nan) for name in TORQUE_ERROR_CAUSES}
     for i, j in enumerate(record.names):
-        est = TorqueEstimator(config.nominal.module(j), config.controller.estimator)
+        mod = config.nominal.module(j)
+        full = TorqueEstimator(mod, config.controller.estimator, period)
+        spring_only = replace(mod, harmonic_drive=replace(
+            mod.harmonic_drive, kinematic_error=(), hysteresis=HysteresisParams()))
+        g = TorqueEstimator(spring_only, config.controller.estimator)
         for r in range(k):
             spring, hys, damp, ke, theta, q = parts[r, i]
             if not (math.isfinite(theta) and math.isfinite(q)):
                 continue
-            at_encoders = est.estimate(theta, q, 0.0).tau       # f̂(θ/N - q)
-            at_true = est.estimate(theta, q - ke, 0.0).tau      # f̂(θ/N - (q - ke)) = f̂(δ)
-            out["encoders"][r, i] = record.tau_hat[r, i] - at_encoders
-            out["kinematic_error"][r, i] = at_encoders - at_true
-            out["compliance_model"][r, i] = at_true - spring
-            out["hysteresis"][r, i] = -hys
+            at_true = full.estimate(theta, q, 0.0).tau           # f̂(true angles)
+            told = g.estimate(theta, q - full.kinematic_error(theta), 0.0).tau
+            true_spring = g.estimate(theta, q - ke, 0.0).tau     # g(δ)
+            out["encoders"][r, i] = record.tau_hat[r, i] - at_true
+            out["kinematic_error"][r, i] = told - true_spring
+            out["compliance_model"][r, i] = true_spring - spring
+            out["hysteresis"][r, i] = (at_true - told) - hys
             out["damping"][r, i] = -damp
     return out
 

@@ -64,14 +64,24 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                 in_process: bool = False, window: tuple[float, float] | None = None,
                 bag: bool = True, storage: str = "mcap", progress: bool = True,
                 log: Any = print, stop_on_fault: bool = False,
-                kill_at: dict[str, float] | None = None) -> dict[str, Any]:
-    """Run the task once and write metrics, figures and the bag into ``out``; the metrics."""
+                kill_at: dict[str, float] | None = None,
+                calibration: Path | None = None) -> dict[str, Any]:
+    """Run the task once and write metrics, figures and the bag into ``out``; the metrics.
+
+    ``calibration`` (``hdforce identify``'s output) is overlaid on ``config``'s nominal
+    parameters for every module (and for the free-space baseline they use).
+    """
     from hdforce.controller_gains import gains_for
     from hdforce.evaluation import compute_metrics, plot_run
     from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
     out.mkdir(parents=True, exist_ok=True)
+    if calibration is not None:
+        from hdforce.calibration import apply_calibration
+
+        config = apply_calibration(config, calibration)
+        log(f"calibration: {calibration} overlaid on the nominal parameters")
     gains = gains_for(config)
     gains_path = out / "gains.yaml"
     save_gains(gains, gains_path)
@@ -80,7 +90,8 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
     baseline = None
     if config.constraint.active:
         baseline = ensure_baseline(config, duration, gains_file=gains_path,
-                                   in_process=in_process, progress=progress, log=log)
+                                   in_process=in_process, progress=progress, log=log,
+                                   calibration_file=calibration)
     bag_path = out / "bag" if bag else None
     if bag_path is not None and bag_path.exists():
         shutil.rmtree(bag_path)
@@ -90,12 +101,14 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                                   in_process=in_process, gains_file=gains_path,
                                   baseline_file=baseline, bag_path=bag_path, storage=storage,
                                   progress=progress, log_dir=out / "logs",
-                                  stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {})))
+                                  stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {}),
+                                  calibration_file=calibration))
     t1 = float(result.record.time[-1])
     win = window if window is not None else (min(5.0, t1), t1)
     metrics = compute_metrics(config, result.record, win, result.loop, result.faults)
     metrics["duration_s"] = duration
     metrics["baseline_file"] = str(baseline) if baseline else None
+    metrics["calibration_file"] = str(calibration) if calibration else None
     metrics["bag"] = str(bag_path) if bag_path else None
     metrics["figures"] = [str(p) for p in plot_run(config, result.record, out)]
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
@@ -141,6 +154,9 @@ class _RunCommand:
         p.add_argument("--stop-on-fault", action="store_true",
                        help="a joint module that dies ends the run (exit 2); by default the "
                             "bridge brakes it, the run goes on and metrics.json lists the fault")
+        p.add_argument("--calibration", default=None, metavar="CALIBRATION.yaml",
+                       help="`hdforce identify` output: overlay it on every module's nominal "
+                            "parameters")
         p.add_argument("--kill", action="append", default=[], metavar="NODE@T",
                        help="fault injection: SIGKILL node NODE (joint name) at simulation "
                             "time T s (repeatable)")
@@ -160,7 +176,8 @@ class _RunCommand:
                               window=tuple(args.window) if args.window else None,
                               bag=not args.no_bag, storage=args.storage,
                               progress=not args.quiet, stop_on_fault=args.stop_on_fault,
-                              kill_at=kill_at)
+                              kill_at=kill_at,
+                              calibration=Path(args.calibration) if args.calibration else None)
         print(summary_table(metrics))
         print(f"metrics: {out / 'metrics.json'}")
         print(f"figures: {', '.join(metrics['figures'])}")

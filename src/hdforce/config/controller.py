@@ -157,12 +157,18 @@ class EstimatorParams:
     saturation_fraction : float
         The estimate saturates (and flags it) where the tan argument of eq. 14 reaches this
         fraction of π/2.
+    hysteresis_filter_hz : float
+        Cutoff (Hz) of the causal first-order low-pass through which a calibrated hysteresis
+        element (``nominal.<joint>.harmonic_drive.hysteresis``) sees the measured deflection:
+        the encoders' noise would otherwise drive its state (each noisy step is a reversal).
+        ``hdforce identify`` fits the element through the same filter.
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
 
     wave_generator_torque: Annotated[Literal["command", "consistent"], STR] = "consistent"
     saturation_fraction: Annotated[float, Gt(0), Lt(1), NUM] = 0.98
+    hysteresis_filter_hz: Annotated[float, Gt(0), NUM] = 50.0
 
 
 @dataclass(frozen=True)

@@ -217,7 +217,21 @@ def _robot(data: Any, file: str, key: str) -> RobotParams:
             raise ConfigError(file, f"{where}.name", f"duplicate module name {mod.name!r}")
         seen.add(mod.name)
         _check_transmission(mod.transmission, file, f"{where}.transmission")
+        if key == "plant":
+            for name in ("kinematic_error", "hysteresis"):
+                if name in _raw_harmonic_drive(data, i):
+                    raise ConfigError(file, f"{where}.harmonic_drive.{name}",
+                                      f"is what a controller is told (nominal); the simulated "
+                                      f"drive's own goes under {where}.transmission")
     return robot
+
+
+def _raw_harmonic_drive(data: Any, i: int) -> Mapping[str, Any]:
+    try:
+        hd = data["modules"][i]["harmonic_drive"]
+    except (KeyError, IndexError, TypeError):
+        return {}
+    return hd if isinstance(hd, Mapping) else {}
 
 
 def _check_transmission(t: TransmissionParams, file: str, key: str) -> None:

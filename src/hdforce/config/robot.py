@@ -31,6 +31,56 @@ Positive = Annotated[float, Gt(0), NUM]
 NonNegative = Annotated[float, Ge(0), NUM]
 Bits = Annotated[int, Ge(0), Le(40), INT]
 
+#: Most kinematic-error harmonics per module (the simulator's table size).
+MAX_KINEMATIC_HARMONICS = 4
+
+
+@dataclass(frozen=True)
+class KinematicHarmonic:
+    """One harmonic of the kinematic (transmission) error.
+
+    The output angle leads the ideal ``theta_m / N`` by
+    ``amplitude * sin(order * theta_m + phase)``, where ``theta_m`` is the wave-generator
+    (motor) angle.
+
+    Attributes
+    ----------
+    order : int
+        Multiple of the wave-generator revolution (1, 2, ...).
+    amplitude : float
+        (rad, link side); catalogs give about 1 arcmin (2.9e-4 rad) peak to peak in all.
+    phase : float
+        (rad).
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    order: Annotated[int, Ge(1), Le(64), INT]
+    amplitude: NonNegative
+    phase: Number = 0.0
+
+
+@dataclass(frozen=True)
+class HysteresisParams:
+    """Dahl-type hysteresis (lost motion) of the flexspline, in parallel with the spring.
+
+    The hysteresis torque ``z`` obeys ``ż = stiffness · (δ̇ - |δ̇| z / torque)``; it tends to
+    ``±torque`` on a long stroke, so the torque-deflection loop is about
+    ``2 torque / K`` wide in deflection.
+
+    Attributes
+    ----------
+    torque : float
+        Saturation torque of the hysteresis element (N·m, link side); 0 disables it.
+    stiffness : float
+        Initial slope of a reversal branch (N·m/rad).
+    """
+
+    __pydantic_config__: ClassVar[ConfigDict] = FORBID
+
+    torque: NonNegative = 0.0
+    stiffness: Positive = 1.0e5
+
 
 @dataclass(frozen=True)
 class HarmonicDriveParams:
@@ -46,6 +96,14 @@ class HarmonicDriveParams:
         Wave-generator stiffness at zero torque, motor side (N·m/rad), eq. 11.
     C_g : float
         Wave-generator hardening coefficient, motor side (1/(N·m)), eq. 11.
+    kinematic_error : tuple of KinematicHarmonic
+        What the controllers know of the unit's kinematic error (``nominal`` only, from a
+        calibration: ``hdforce identify``); the estimator adds it to the measured deflection.
+        The simulated drive's own is ``transmission.kinematic_error``.
+    hysteresis : HysteresisParams
+        The Dahl element the estimator runs in parallel with the spring (``nominal`` only,
+        from a calibration); torque 0 (the default) for none. The simulated drive's own is
+        ``transmission.hysteresis``.
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
@@ -54,6 +112,14 @@ class HarmonicDriveParams:
     C_f: Positive
     K_go: Positive
     C_g: Positive
+    kinematic_error: Annotated[tuple[KinematicHarmonic, ...],
+                               sequence("harmonics", MAX_KINEMATIC_HARMONICS)] = ()
+    hysteresis: HysteresisParams = field(default_factory=HysteresisParams)
+
+    @property
+    def paper_law_only(self) -> bool:
+        """True when this is eqs. 9-13 and nothing else (no kinematic error, no hysteresis)."""
+        return not self.kinematic_error and self.hysteresis.torque == 0.0
 
 
 @dataclass(frozen=True)
@@ -138,53 +204,6 @@ class CatalogStiffness:
 
 
 @dataclass(frozen=True)
-class KinematicHarmonic:
-    """One harmonic of the kinematic (transmission) error.
-
-    The output angle leads the ideal ``theta_m / N`` by
-    ``amplitude * sin(order * theta_m + phase)``, where ``theta_m`` is the wave-generator
-    (motor) angle.
-
-    Attributes
-    ----------
-    order : int
-        Multiple of the wave-generator revolution (1, 2, ...).
-    amplitude : float
-        (rad, link side); catalogs give about 1 arcmin (2.9e-4 rad) peak to peak in all.
-    phase : float
-        (rad).
-    """
-
-    __pydantic_config__: ClassVar[ConfigDict] = FORBID
-
-    order: Annotated[int, Ge(1), Le(64), INT]
-    amplitude: NonNegative
-    phase: Number = 0.0
-
-
-@dataclass(frozen=True)
-class HysteresisParams:
-    """Dahl-type hysteresis (lost motion) of the flexspline, in parallel with the spring.
-
-    The hysteresis torque ``z`` obeys ``ż = stiffness · (δ̇ - |δ̇| z / torque)``; it tends to
-    ``±torque`` on a long stroke, so the torque-deflection loop is about
-    ``2 torque / K`` wide in deflection.
-
-    Attributes
-    ----------
-    torque : float
-        Saturation torque of the hysteresis element (N·m, link side); 0 disables it.
-    stiffness : float
-        Initial slope of a reversal branch (N·m/rad).
-    """
-
-    __pydantic_config__: ClassVar[ConfigDict] = FORBID
-
-    torque: NonNegative = 0.0
-    stiffness: Positive = 1.0e5
-
-
-@dataclass(frozen=True)
 class DriveFrictionParams:
     """Friction inside the harmonic drive, on the wave generator (motor side).
 
@@ -241,9 +260,6 @@ class TransmissionParams:
                 and self.hysteresis.torque == 0.0 and self.damping == 0.0
                 and self.friction.coulomb == 0.0 and self.friction.load == 0.0)
 
-
-#: Most kinematic-error harmonics per module (the simulator's table size).
-MAX_KINEMATIC_HARMONICS = 4
 
 
 @dataclass(frozen=True)

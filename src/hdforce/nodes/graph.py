@@ -82,6 +82,9 @@ class RunOptions:
         (:mod:`hdforce.link_auth`); False runs them unauthenticated (the
         behaviour before; experiments). Set by the runner: ``link_key_file`` (the file, removed
         at the end of the run).
+    calibration_file : Path or None
+        ``hdforce identify``'s output, overlaid on every module's nominal parameters
+        (``config`` must already carry it: :func:`hdforce.calibration.apply_calibration`).
     """
 
     config: Config
@@ -102,6 +105,7 @@ class RunOptions:
     kill_at: dict[str, float] = field(default_factory=dict)
     link_auth: bool = True
     link_key_file: Path | None = None
+    calibration_file: Path | None = None
 
     @property
     def recording_decimation(self) -> int:
@@ -216,6 +220,8 @@ def _module_args(opts: RunOptions, joint: str) -> list[str]:
         args += ["--link-key-file", str(opts.link_key_file)]
     if opts.gains_file is not None:
         args += ["--gains", str(opts.gains_file)]
+    if opts.calibration_file is not None:
+        args += ["--calibration", str(opts.calibration_file)]
     if opts.baseline_file is not None and not opts.free_space:
         args += ["--baseline", str(opts.baseline_file)]
     if opts.free_space:
@@ -298,7 +304,9 @@ def run_graph(opts: RunOptions) -> RunResult:
                     str(opts.baseline_file or "") if not opts.free_space else "",
                     opts.free_space, context=ctx, parameter_overrides=[
                         Parameter("telemetry_decimation", value=opts.recording_decimation),
-                        Parameter("link_key_file", value=str(opts.link_key_file or ""))])
+                        Parameter("link_key_file", value=str(opts.link_key_file or "")),
+                        Parameter("calibration_file",
+                                  value=str(opts.calibration_file or ""))])
                 modules.append(node)            # destroyed in the finally block either way
                 if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                     raise RunError(f"joint module {j} failed to configure: {node.last_error}")
@@ -517,7 +525,8 @@ def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpa
 
 def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None = None,
                     in_process: bool = False, force: bool = False, progress: bool = True,
-                    log: Callable[[str], None] = print) -> Path:
+                    log: Callable[[str], None] = print,
+                    calibration_file: Path | None = None) -> Path:
     """The cached free-space baseline for ``config`` and ``duration``; run it when missing.
 
     The free-space run is always lockstep (deterministic), with the constraint removed and
@@ -531,7 +540,8 @@ def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None 
         f"(cached in {path})")
     result = run_graph(RunOptions(config=config, duration=duration, mode="lockstep",
                                   in_process=in_process, free_space=True,
-                                  gains_file=gains_file, progress=progress))
+                                  gains_file=gains_file, progress=progress,
+                                  calibration_file=calibration_file))
     baseline = baseline_from_record(config, result.record, key)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}.npz")

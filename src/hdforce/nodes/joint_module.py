@@ -45,6 +45,7 @@ from rclpy.lifecycle import State, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
 from hdforce.baseline import FreeSpaceBaseline
+from hdforce.calibration import apply_calibration
 from hdforce.config import Config, load_config
 from hdforce.control_law import JointModuleLaw, ModuleCommand, ModuleSample, ModuleTelemetry
 from hdforce.controller_gains import gains_for
@@ -126,6 +127,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             description="Publish telemetry for the samples whose index is a multiple of N "
                         "(0: never)",
             integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
+        self.declare_parameter("calibration_file", "", ParameterDescriptor(
+            description="`hdforce identify` output overlaid on the nominal parameters "
+                        "(empty: the data sheet)", read_only=True))
         self.declare_parameter("link_key_file", "", ParameterDescriptor(
             description="The run's link key (hex, owner-only file): encoder samples must carry "
                         "the bridge's tag and commands are tagged; empty: no authentication"))
@@ -175,7 +179,11 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         if not path:
             raise ValueError("parameter 'config' is empty")
         # A module knows its nominal data, the task and its own gains: never the plant.
-        config = load_config(path).controller_view()
+        config = load_config(path)
+        cal_path = str(self.get_parameter("calibration_file").value)
+        if cal_path:
+            config = apply_calibration(config, cal_path)
+        config = config.controller_view()
         if joint not in config.joint_names:
             raise ValueError(f"{path}: unknown joint {joint!r}; known: "
                              f"{', '.join(config.joint_names)}")

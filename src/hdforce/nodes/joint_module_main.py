@@ -2,11 +2,12 @@
 
     hdforce-joint-module --config CONFIG --joint joint1 [--gains G.yaml] [--baseline B.npz]
                          [--free-space] [--no-autostart] [--link-key-file KEY]
+                         [--calibration CALIBRATION.yaml]
                          [--ros-args ...]
 
 By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
 for a lifecycle manager. ``--ros-args --params-file P.yaml`` works as usual (parameters: joint,
-config, gains_file, baseline_file, free_space, telemetry_decimation). Exits 0 on SIGINT/SIGTERM,
+config, gains_file, baseline_file, free_space, telemetry_decimation, calibration_file). Exits 0 on SIGINT/SIGTERM,
 2 with one line when the configuration, gains or baseline are bad.
 """
 
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="no force control (records the baseline)")
     parser.add_argument("--no-autostart", action="store_true",
                         help="do not configure and activate")
+    parser.add_argument("--calibration", default="",
+                        help="calibration YAML from `hdforce identify`, overlaid on nominal")
     parser.add_argument("--link-key-file", default="",
                         help="the run's link key: accept only encoder samples tagged with it "
                              "and tag the commands (docs/threat_model.md)")
@@ -69,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         try:
             overrides = []
+            if args.calibration:
+                from rclpy.parameter import Parameter
+
+                overrides.append(Parameter("calibration_file", value=args.calibration))
             if args.link_key_file:
                 from rclpy.parameter import Parameter
 

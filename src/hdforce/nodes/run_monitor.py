@@ -67,10 +67,17 @@ def run_custom_data(opts: Any) -> dict[str, str]:
         KEY_FREE_SPACE: str(bool(opts.free_space)).lower(),
         KEY_IN_PROCESS: str(bool(opts.in_process)).lower(),
     }
-    try:
-        data[KEY_CONFIG_YAML] = Path(config.path).read_text()
-    except OSError:
-        pass
+    if getattr(opts, "calibration_file", None) is not None:
+        # the calibrated configuration itself (its nominal carries the calibration), so that
+        # report and re-drive see what the modules ran with
+        import yaml
+
+        data[KEY_CONFIG_YAML] = yaml.safe_dump(config.raw, sort_keys=False)
+    else:
+        try:
+            data[KEY_CONFIG_YAML] = Path(config.path).read_text()
+        except OSError:
+            pass
     if opts.gains_file is not None:
         data[KEY_GAINS_YAML] = Path(opts.gains_file).read_text()
     if opts.baseline_file is not None and not opts.free_space:

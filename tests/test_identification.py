@@ -1,0 +1,270 @@
+"""Self-calibration: the drive identification, its file, and the estimator that uses it.
+
+Tier 1 (no ROS): the Dahl recursion against a fine numerical integration, the fit against the
+*simulated plant* (hdforce_sim, which shares no code with the controllers' model) in a
+closed-loop excitation, the estimator's calibrated terms against independent formulas, and
+the calibration file's round trip and errors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hdforce.calibration import (
+    apply_calibration,
+    calibration_document,
+    load_calibration,
+    write_calibration,
+)
+from hdforce.config import (
+    ConfigError,
+    EstimatorParams,
+    HysteresisParams,
+    KinematicHarmonic,
+    load_config,
+)
+from hdforce.estimator import TorqueEstimator
+from hdforce.identification import (
+    IdentificationError,
+    ModuleRecording,
+    causal_lowpass,
+    dahl_response,
+    identify_drive,
+)
+from hdforce.identify_cmd import excitation_config
+
+CONFIG_A = "config/config_a.yaml"
+
+
+def dahl_reference(delta: np.ndarray, torque: float, stiffness: float, substeps: int = 2000
+                   ) -> np.ndarray:
+    """ż = σ (δ̇ - |δ̇| z / τ_h) by explicit Euler with many substeps per segment."""
+    z = np.zeros_like(delta)
+    zz = 0.0
+    for k in range(1, delta.size):
+        d = (delta[k] - delta[k - 1]) / substeps
+        for _ in range(substeps):
+            zz += stiffness * (d - abs(d) * zz / torque)
+        z[k] = zz
+    return z
+
+
+def test_dahl_response_matches_a_fine_integration() -> None:
+    t = np.linspace(0.0, 1.0, 400)
+    delta = 3e-5 * np.sin(2 * math.pi * 2 * t) + 1e-5 * np.sin(2 * math.pi * 7 * t)
+    ref = dahl_reference(delta, 0.8, 5e4)
+    got = dahl_response(delta, 0.8, 5e4)
+    assert np.max(np.abs(got - ref)) < 1e-3 * 0.8
+    # the loop saturates towards ±τ_h on long strokes and never leaves the band
+    assert np.max(np.abs(got)) <= 0.8
+    long = np.concatenate([np.linspace(0, 1e-3, 200), np.linspace(1e-3, -1e-3, 400)])
+    z = dahl_response(long, 0.8, 5e4)
+    assert z[199] == pytest.approx(0.8, rel=1e-6)
+    assert z[-1] == pytest.approx(-0.8, rel=1e-6)
+
+
+def test_dahl_response_handles_strokes_far_longer_than_one_block() -> None:
+    # thousands of saturating reversals: the blocked evaluation must stay finite and exact
+    delta = 1e-3 * np.sign(np.sin(np.arange(20000) * 0.37))
+    z = dahl_response(delta, 0.5, 1e6)
+    assert np.all(np.isfinite(z))
+    steps = np.diff(delta)
+    moving = np.flatnonzero(steps != 0) + 1
+    assert np.allclose(z[moving], 0.5 * np.sign(steps[moving - 1]))
+
+
+def simulate_excitation(config_path: str, seconds: float, overrides: dict | None = None
+                        ) -> tuple[object, dict[str, ModuleRecording]]:
+    """The excitation of `hdforce identify` on the simulated plant, without ROS."""
+    from hdforce_sim.physics import Physics
+
+    from hdforce.control_law import JointModuleLaw, ModuleSample
+    from hdforce.controller_gains import gains_for
+
+    cfg = load_config(config_path)
+    if overrides:
+        cfg = cfg.with_overrides(overrides)
+    exc = excitation_config(cfg)
+    view = exc.controller_view()
+    laws = [JointModuleLaw(view, j, gains_for(view), None) for j in exc.joint_names]
+    steps = round(seconds / exc.simulation.control_period) + 1
+    n = len(laws)
+    t = np.zeros(steps)
+    th = np.zeros((steps, n))
+    q = np.zeros((steps, n))
+    tm = np.zeros((steps, n))
+    with Physics(exc, constrained=False) as ph:
+        for k in range(steps):
+            s = ph.sample()
+            t[k] = s.stamp
+            th[k] = s.motor_angle
+            q[k] = s.link_angle
+            cmd = np.array([law.update(ModuleSample(s.stamp, float(s.motor_angle[i]),
+                                                    float(s.link_angle[i])),
+                                       exc.simulation.control_period).motor_torque
+                            for i, law in enumerate(laws)])
+            tm[k] = ph.set_motor_torques(cmd)
+            ph.step()
+    recs = {j: ModuleRecording(j, t, th[:, i], q[:, i], tm[:, i])
+            for i, j in enumerate(exc.joint_names)}
+    return cfg, recs
+
+
+@pytest.fixture(scope="module")
+def told_25_percent_stiff() -> tuple[object, dict[str, ModuleRecording]]:
+    """Realistic plant (config a); the controllers told K_fo 25 % above the plant's, no
+    kinematic error."""
+    cfg = load_config(CONFIG_A)
+    k_plant = cfg.plant.modules[0].harmonic_drive.K_fo
+    over = {"nominal": {j: {"harmonic_drive": {"K_fo": 1.25 * k_plant}}
+                        for j in cfg.joint_names}}
+    return simulate_excitation(CONFIG_A, 20.0, over)
+
+
+def test_identifies_the_plant_stiffness_and_kinematic_error(told_25_percent_stiff) -> None:
+    cfg, recs = told_25_percent_stiff
+    for i, j in enumerate(cfg.joint_names):  # type: ignore[attr-defined]
+        plant = cfg.plant.modules[i]  # type: ignore[attr-defined]
+        fit = identify_drive(recs[j], cfg.nominal.module(j))  # type: ignore[attr-defined]
+        k = plant.harmonic_drive.K_fo
+        assert abs(fit.values["K_fo"] - k) < 0.03 * k, (j, fit.values["K_fo"])
+        assert fit.std_errors["K_fo"] < 0.01 * k
+        got = {h["order"]: h for h in fit.kinematic_error_harmonics()}
+        for h in plant.transmission.kinematic_error:
+            assert h.order in got, (j, h.order, fit.not_identified)
+            assert abs(got[h.order]["amplitude"] - h.amplitude) < 0.10 * h.amplitude
+            # same harmonic in phase (mod 2π)
+            dphi = math.remainder(got[h.order]["phase"] - h.phase, 2 * math.pi)
+            assert abs(dphi) < 0.15
+        # the hysteresis element is identified (the plant has one)
+        assert fit.values.get("hysteresis_torque", 0.0) > 0.1
+
+
+def test_calibration_file_round_trip_and_overlay(told_25_percent_stiff, tmp_path: Path) -> None:
+    cfg, recs = told_25_percent_stiff
+    fits = [identify_drive(recs[j], cfg.nominal.module(j))  # type: ignore[attr-defined]
+            for j in cfg.joint_names]  # type: ignore[attr-defined]
+    doc = calibration_document(fits, config_name="config_a", source="test")
+    path = write_calibration(tmp_path / "calibration.yaml", doc)
+    assert load_calibration(path) == doc
+    cal = apply_calibration(load_config(CONFIG_A), path)
+    for f in fits:
+        hd = cal.nominal.module(f.joint).harmonic_drive
+        assert hd.K_fo == f.values["K_fo"]
+        assert len(hd.kinematic_error) == len(f.kinematic_error_harmonics())
+        assert hd.hysteresis.torque == f.values["hysteresis_torque"]
+    # the plant is untouched
+    assert cal.plant == load_config(CONFIG_A).plant
+
+
+def test_weak_excitation_is_an_error_naming_the_parameter() -> None:
+    cfg = load_config(CONFIG_A)
+    rng = np.random.default_rng(1)
+    k = 4000
+    t = np.arange(k) * 1e-3
+    rec = ModuleRecording("joint1", t, rng.normal(0, 1e-6, k), rng.normal(0, 1e-8, k),
+                          np.zeros(k))
+    with pytest.raises(IdentificationError, match="too weak to identify K_fo"):
+        identify_drive(rec, cfg.nominal.module("joint1"))
+
+
+@pytest.mark.parametrize("bad, match", [
+    ("nan", "NaN"), ("gap", "not uniformly spaced"), ("short", "too few"),
+    ("shape", "must be equal"),
+])
+def test_bad_recordings_are_one_line_errors(bad: str, match: str) -> None:
+    k = 9000
+    t = np.arange(k) * 1e-3
+    a = np.zeros(k)
+    kw = dict(time=t, motor_angle=a.copy(), link_angle=a.copy(), motor_torque=a.copy())
+    if bad == "nan":
+        kw["link_angle"][5] = math.nan
+    elif bad == "gap":
+        kw["time"] = np.concatenate([t[:100], t[101:] + 0.0, [t[-1] + 2e-3]])
+    elif bad == "short":
+        kw = {k2: v[:300] for k2, v in kw.items()}
+    elif bad == "shape":
+        kw["motor_torque"] = a[:-1]
+    with pytest.raises(IdentificationError, match=match) as info:
+        rec = ModuleRecording("joint1", **kw)
+        identify_drive(rec, load_config(CONFIG_A).nominal.module("joint1"))
+    assert "\n" not in str(info.value)
+
+
+def test_estimator_subtracts_the_calibrated_kinematic_error() -> None:
+    cfg = load_config(CONFIG_A)
+    mod = cfg.nominal.module("joint1")
+    harmonics = (KinematicHarmonic(order=1, amplitude=4e-5, phase=0.4),
+                 KinematicHarmonic(order=2, amplitude=1.2e-4, phase=-0.9))
+    cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, kinematic_error=harmonics))
+    plain = TorqueEstimator(mod, EstimatorParams())
+    calibrated = TorqueEstimator(cal, EstimatorParams())
+    N = mod.gear_ratio
+    for theta in np.linspace(-40.0, 40.0, 37):
+        ke = 4e-5 * math.sin(theta + 0.4) + 1.2e-4 * math.sin(2 * theta - 0.9)
+        q = theta / N - 2e-3                      # 2 mrad of measured deflection
+        expected = plain.estimate(theta, q - ke).tau  # the deflection the drive carries
+        assert calibrated.estimate(theta, q).tau == pytest.approx(expected, rel=1e-12,
+                                                                   abs=1e-9)
+
+
+def test_estimator_hysteresis_equals_the_offline_recursion() -> None:
+    """The online element (causal filter + exact Dahl step) is the identification's."""
+    cfg = load_config(CONFIG_A)
+    mod = cfg.nominal.module("joint1")
+    hys = HysteresisParams(torque=0.6, stiffness=3e4)
+    cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, hysteresis=hys))
+    params = EstimatorParams()
+    period = 1e-3
+    est = TorqueEstimator(cal, params, period)
+    spring = TorqueEstimator(mod, params)
+    rng = np.random.default_rng(3)
+    k = 3000
+    t = np.arange(k) * period
+    delta = 2e-3 * np.sin(2 * math.pi * 0.7 * t) + rng.normal(0, 2e-6, k)
+    theta = 30.0 * np.sin(0.5 * t)
+    q = theta / mod.gear_ratio - delta
+    got = np.array([est.estimate(a, b).tau - spring.estimate(a, b).tau
+                    for a, b in zip(theta, q, strict=True)])
+    ref = dahl_response(causal_lowpass(theta / mod.gear_ratio - q,
+                                       params.hysteresis_filter_hz, period), 0.6, 3e4)
+    assert np.max(np.abs(got - ref)) < 1e-9
+    with pytest.raises(ValueError, match="period"):
+        TorqueEstimator(cal, params)
+
+
+def test_calibration_errors_name_the_file_and_key(tmp_path: Path) -> None:
+    cfg = load_config(CONFIG_A)
+    p = tmp_path / "cal.yaml"
+    p.write_text("hdforce_calibration: 1\nnominal:\n  joint9: {harmonic_drive: {K_fo: 1.0}}\n")
+    with pytest.raises(ConfigError, match=r"cal\.yaml: nominal\.joint9: unknown joint"):
+        apply_calibration(cfg, p)
+    p.write_text("hdforce_calibration: 1\nnominal:\n  joint1: {harmonic_drive: {K_fo: -3}}\n")
+    with pytest.raises(ConfigError, match=r"cal\.yaml: .*K_fo"):
+        apply_calibration(cfg, p)
+    p.write_text("hdforce_calibration: 1\nnominal:\n  joint1: {link: {mass: 3}}\n")
+    with pytest.raises(ConfigError, match=r"cal\.yaml: nominal\.joint1\.link"):
+        apply_calibration(cfg, p)
+    p.write_text("nominal: {}\n")
+    with pytest.raises(ConfigError, match="hdforce_calibration"):
+        apply_calibration(cfg, p)
+    with pytest.raises(ConfigError, match="no such calibration file"):
+        apply_calibration(cfg, tmp_path / "missing.yaml")
+
+
+def test_plant_drive_effects_belong_under_transmission() -> None:
+    cfg = load_config(CONFIG_A)
+    raw = dict(cfg.raw)
+    import copy
+
+    raw = copy.deepcopy(cfg.raw)
+    raw["plant"]["modules"][0]["harmonic_drive"]["hysteresis"] = {"torque": 0.5}
+    from hdforce.config import parse_config
+
+    with pytest.raises(ConfigError, match=r"plant\.modules\[0\]\.harmonic_drive\.hysteresis"):
+        parse_config(raw, "x.yaml")
