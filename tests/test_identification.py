@@ -116,21 +116,25 @@ def simulate_excitation(config_path: str, seconds: float, overrides: dict | None
 
 
 @pytest.fixture(scope="module")
-def told_25_percent_stiff() -> tuple[object, dict[str, ModuleRecording]]:
+def told_25_percent_stiff() -> tuple[object, dict[str, ModuleRecording], list]:
     """Realistic plant (config a); the controllers told K_fo 25 % above the plant's, no
-    kinematic error."""
+    kinematic error: the excitation and each module's fit."""
     cfg = load_config(CONFIG_A)
     k_plant = cfg.plant.modules[0].harmonic_drive.K_fo
     over = {"nominal": {j: {"harmonic_drive": {"K_fo": 1.25 * k_plant}}
                         for j in cfg.joint_names}}
-    return simulate_excitation(CONFIG_A, 20.0, over)
+    told, recs = simulate_excitation(CONFIG_A, 16.0, over)
+    fits = [identify_drive(recs[j], told.nominal.module(j))  # type: ignore[attr-defined]
+            for j in told.joint_names]  # type: ignore[attr-defined]
+    return told, recs, fits
 
 
 def test_identifies_the_plant_stiffness_and_kinematic_error(told_25_percent_stiff) -> None:
-    cfg, recs = told_25_percent_stiff
+    cfg, _recs, fits = told_25_percent_stiff
     for i, j in enumerate(cfg.joint_names):  # type: ignore[attr-defined]
         plant = cfg.plant.modules[i]  # type: ignore[attr-defined]
-        fit = identify_drive(recs[j], cfg.nominal.module(j))  # type: ignore[attr-defined]
+        fit = fits[i]
+        assert fit.joint == j
         k = plant.harmonic_drive.K_fo
         assert abs(fit.values["K_fo"] - k) < 0.03 * k, (j, fit.values["K_fo"])
         assert fit.std_errors["K_fo"] < 0.01 * k
@@ -146,9 +150,7 @@ def test_identifies_the_plant_stiffness_and_kinematic_error(told_25_percent_stif
 
 
 def test_calibration_file_round_trip_and_overlay(told_25_percent_stiff, tmp_path: Path) -> None:
-    cfg, recs = told_25_percent_stiff
-    fits = [identify_drive(recs[j], cfg.nominal.module(j))  # type: ignore[attr-defined]
-            for j in cfg.joint_names]  # type: ignore[attr-defined]
+    _, _, fits = told_25_percent_stiff
     doc = calibration_document(fits, config_name="config_a", source="test")
     path = write_calibration(tmp_path / "calibration.yaml", doc)
     assert load_calibration(path) == doc
@@ -268,3 +270,38 @@ def test_plant_drive_effects_belong_under_transmission() -> None:
 
     with pytest.raises(ConfigError, match=r"plant\.modules\[0\]\.harmonic_drive\.hysteresis"):
         parse_config(raw, "x.yaml")
+
+
+def run_cli(*args: str) -> tuple[int, str]:
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "hdforce.cli", *args], capture_output=True,
+                       text=True, timeout=120)
+    return p.returncode, p.stderr.strip()
+
+
+def test_identify_refuses_a_bag_without_the_modules_topics(tmp_path: Path) -> None:
+    from hdforce.bag import BagWriter
+
+    bag = tmp_path / "bag"
+    with BagWriter(bag) as w:
+        w.add_topic("/clock", "rosgraph_msgs/msg/Clock")
+    code, err = run_cli("identify", "--config", CONFIG_A, "--bag", str(bag), "--out",
+                        str(tmp_path / "cal.yaml"))
+    assert code == 2
+    assert err.count("\n") == 0 and "no topic /joint1/motor_encoder" in err
+    code, err = run_cli("identify", "--config", CONFIG_A, "--bag", str(tmp_path / "nope"),
+                        "--out", str(tmp_path / "cal.yaml"))
+    assert code == 2 and "no such bag" in err and err.count("\n") == 0
+    assert not (tmp_path / "cal.yaml").exists()
+
+
+def test_run_refuses_a_bad_calibration_before_starting(tmp_path: Path) -> None:
+    cal = tmp_path / "cal.yaml"
+    cal.write_text("hdforce_calibration: 1\nnominal:\n  joint1: {harmonic_drive: "
+                   "{C_f: 0}}\n")
+    code, err = run_cli("run", "--config", CONFIG_A, "--calibration", str(cal), "--duration",
+                        "1", "--out", str(tmp_path / "out"), "--quiet")
+    assert code == 2 and err.count("\n") == 0
+    assert "cal.yaml" in err and "C_f" in err

@@ -52,7 +52,8 @@ def calibration_document(fits: Sequence[DriveFit], *, config_name: str, source: 
                             "not_identified": dict(f.not_identified),
                             "residual_rms": f.residual_rms, "torque_rms": f.torque_rms,
                             "samples": f.samples} for f in fits}
-    return _plain(doc)
+    plain: dict[str, Any] = _plain(doc)
+    return plain
 
 
 def _plain(x: Any) -> Any:

@@ -643,8 +643,8 @@ class FitCurves:
     ke_fitted: FloatArray
 
 
-def fit_curves(rec: ModuleRecording | Sequence[ModuleRecording], module: ModuleParams, fit: DriveFit,
-               options: IdentificationOptions | None = None) -> FitCurves:
+def fit_curves(rec: ModuleRecording | Sequence[ModuleRecording], module: ModuleParams,
+               fit: DriveFit, options: IdentificationOptions | None = None) -> FitCurves:
     """Measured vs fitted torque-deflection curve and kinematic error of ``fit``."""
     from hdforce.harmonic_drive import Compliance
 

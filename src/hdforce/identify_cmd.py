@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import math
 import sys
 import time
@@ -138,7 +139,7 @@ def recordings_from_bag(bag_path: Path, config: Config
         edges = np.concatenate([[0], breaks + 1, [s.size]])
         limit = config.nominal.module(j).motor_torque_limit
         segments = []
-        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        for lo, hi in itertools.pairwise(edges):
             keep = stamps[int(lo):int(hi)]
             if len(keep) < 2:
                 continue
@@ -158,7 +159,8 @@ def plot_fit(rec: list[ModuleRecording], config: Config, fit: DriveFit, path: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    c = fit_curves(rec, config.nominal.module(fit.joint), fit)
+    c = fit_curves(rec, config.nominal.module(fit.joint), fit, IdentificationOptions(
+        hysteresis_filter_hz=config.controller.estimator.hysteresis_filter_hz))
     step = max(1, c.deflection.size // 20000)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     a1.plot(c.deflection[::step] * 1e3, c.torque_measured[::step], ",", alpha=0.4,
@@ -216,13 +218,16 @@ def identify(config: Config, out: Path, *, bag: Path | None = None, duration: fl
                 f"{f['what']}; its samples from then on are not used")
     t0 = time.monotonic()
     recs = recordings_from_bag(bag, config)
+    # the hysteresis element is fitted through the filter the estimator will run it with
+    options = IdentificationOptions(
+        hysteresis_filter_hz=config.controller.estimator.hysteresis_filter_hz)
     fits = []
     for j, segs in recs.items():
         samples = sum(r.time.size for r in segs)
         if len(segs) > 1:
             log(f"  {j}: {samples} samples in {len(segs)} gap-free segments (the recording "
                 f"lost messages)")
-        fits.append(identify_drive(segs, config.nominal.module(j), IdentificationOptions()))
+        fits.append(identify_drive(segs, config.nominal.module(j), options))
     seconds = time.monotonic() - t0
     doc = calibration_document(fits, config_name=config.name, source=source, seconds=seconds)
     write_calibration(out, doc)

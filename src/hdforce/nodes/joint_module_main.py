@@ -7,8 +7,9 @@
 
 By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
 for a lifecycle manager. ``--ros-args --params-file P.yaml`` works as usual (parameters: joint,
-config, gains_file, baseline_file, free_space, telemetry_decimation, calibration_file). Exits 0 on SIGINT/SIGTERM,
-2 with one line when the configuration, gains or baseline are bad.
+config, gains_file, baseline_file, free_space, telemetry_decimation, calibration_file).
+Exits 0 on SIGINT/SIGTERM, 2 with one line when the configuration, gains, baseline or
+calibration are bad.
 """
 
 from __future__ import annotations
