@@ -79,6 +79,16 @@ def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
     assert m["loop"]["processes"] == 1
     _check_tracking(m, 2.0)
     assert (tmp_path / "bag").exists()
+    # what `hdforce identify --bag` takes from a run: each module's own samples, gap-free
+    from hdforce.identify_cmd import recordings_from_bag
+
+    recs = recordings_from_bag(tmp_path / "bag", cfg)
+    for j in cfg.joint_names:
+        (rec,) = recs[j]
+        assert rec.time.size == m["loop"]["cycles"]
+        assert rec.period == pytest.approx(cfg.simulation.control_period, rel=1e-9)
+        assert np.all(np.abs(rec.motor_torque) <= cfg.nominal.module(j).motor_torque_limit)
+        assert np.ptp(rec.motor_angle) > 0 and np.ptp(rec.link_angle) > 0
 
 
 @pytest.mark.e2e
