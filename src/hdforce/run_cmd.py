@@ -1,7 +1,8 @@
 """``hdforce run`` and ``hdforce calibrate``: the paper's section 5 as a distributed ROS 2 run.
 
     hdforce run --config CONFIG --duration S --out DIR [--mode lockstep|realtime] [--in-process]
-                [--window T0 T1] [--no-bag] [--storage mcap|sqlite3]
+                [--window T0 T1] [--no-bag] [--storage mcap|sqlite3] [--hosts localhost|netns]
+                [--kill NODE@T] [--cut-link NODE@T] [--rejoin-after S] [--enable-after S]
     hdforce calibrate --config CONFIG [--duration S] [--force]
 
 ``run`` synthesizes (or loads) the gains, makes sure the free-space baseline of eq. 15 exists
@@ -64,7 +65,9 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                 in_process: bool = False, window: tuple[float, float] | None = None,
                 bag: bool = True, storage: str = "mcap", progress: bool = True,
                 log: Any = print, stop_on_fault: bool = False,
-                kill_at: dict[str, float] | None = None) -> dict[str, Any]:
+                kill_at: dict[str, float] | None = None, hosts: str = "localhost",
+                cut_link_at: dict[str, float] | None = None,
+                rejoin: dict[str, tuple[float, float]] | None = None) -> dict[str, Any]:
     """Run the task once and write metrics, figures and the bag into ``out``; the metrics."""
     from hdforce.controller_gains import gains_for
     from hdforce.evaluation import compute_metrics, plot_run
@@ -86,11 +89,26 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
         shutil.rmtree(bag_path)
     log(f"run: {config.name}, {duration:g} s, {mode}, "
         f"{'in one process' if in_process else 'one process per node'}")
-    result = run_graph(RunOptions(config=config, duration=duration, mode=mode,
-                                  in_process=in_process, gains_file=gains_path,
-                                  baseline_file=baseline, bag_path=bag_path, storage=storage,
-                                  progress=progress, log_dir=out / "logs",
-                                  stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {})))
+    opts = RunOptions(config=config, duration=duration, mode=mode, in_process=in_process,
+                      gains_file=gains_path, baseline_file=baseline, bag_path=bag_path,
+                      storage=storage, progress=progress, log_dir=out / "logs",
+                      stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {}),
+                      cut_link_at=dict(cut_link_at or {}), rejoin=dict(rejoin or {}))
+    if hosts == "netns":
+        import dataclasses
+
+        from hdforce import netns
+
+        if in_process:
+            raise HdforceError("--hosts netns needs one process per node (not --in-process)")
+        with netns.namespaces([*config.joint_names, "sim_bridge", "recorder"]) as plan:
+            log(f"hosts: one network namespace per node, {plan.prefix}* on {plan.subnet} "
+                f"(bridge br0 in {plan.switch}), discovery SUBNET inside")
+            result = run_graph(dataclasses.replace(opts, netns=plan))
+    else:
+        if cut_link_at:
+            raise HdforceError("--cut-link needs --hosts netns")
+        result = run_graph(opts)
     t1 = float(result.record.time[-1])
     win = window if window is not None else (min(5.0, t1), t1)
     metrics = compute_metrics(config, result.record, win, result.loop, result.faults)
@@ -107,7 +125,8 @@ def _check_duration(duration: float) -> None:
         raise HdforceError(f"--duration must be a finite number of seconds > 0, got {duration}")
 
 
-def _parse_kills(items: list[str], joints: tuple[str, ...]) -> dict[str, float]:
+def _parse_kills(items: list[str], joints: tuple[str, ...], option: str = "--kill"
+                 ) -> dict[str, float]:
     """``["joint2@25"]`` -> ``{"joint2": 25.0}``; a one-line HdforceError when malformed."""
     out: dict[str, float] = {}
     for item in items:
@@ -117,7 +136,7 @@ def _parse_kills(items: list[str], joints: tuple[str, ...]) -> dict[str, float]:
         except ValueError:
             when = math.nan
         if not sep or node not in joints or not (math.isfinite(when) and when >= 0):
-            raise HdforceError(f"--kill {item!r}: expected NODE@T with NODE one of "
+            raise HdforceError(f"{option} {item!r}: expected NODE@T with NODE one of "
                                f"{', '.join(joints)} and T >= 0 simulation seconds")
         out[node] = when
     return out
@@ -144,6 +163,17 @@ class _RunCommand:
         p.add_argument("--kill", action="append", default=[], metavar="NODE@T",
                        help="fault injection: SIGKILL node NODE (joint name) at simulation "
                             "time T s (repeatable)")
+        p.add_argument("--hosts", choices=("localhost", "netns"), default="localhost",
+                       help="netns: every node in a network namespace of its own, created for "
+                            "the run and removed afterwards (needs root)")
+        p.add_argument("--cut-link", action="append", default=[], metavar="NODE@T",
+                       help="with --hosts netns: cut joint NODE's link at simulation time T s")
+        p.add_argument("--rejoin-after", type=float, default=None, metavar="S",
+                       help="with --kill: restart each killed module with --rejoin S "
+                            "simulation seconds after its kill")
+        p.add_argument("--enable-after", type=float, default=1.0, metavar="S",
+                       help="with --rejoin-after: call the bridge's /<joint>/enable S "
+                            "simulation seconds after the restart (default 1)")
 
     def run(self, args: argparse.Namespace) -> int:
         _check_duration(args.duration)
@@ -154,13 +184,25 @@ class _RunCommand:
                                f"{args.window[0]} {args.window[1]}")
         config = load_config(args.config)
         kill_at = _parse_kills(args.kill, config.joint_names)
+        cuts = _parse_kills(args.cut_link, config.joint_names, "--cut-link")
+        rejoin: dict[str, tuple[float, float]] = {}
+        if args.rejoin_after is not None:
+            for v, name in ((args.rejoin_after, "--rejoin-after"),
+                            (args.enable_after, "--enable-after")):
+                if not (math.isfinite(v) and v > 0):
+                    raise HdforceError(f"{name} must be a finite number of seconds > 0, got {v}")
+            if not kill_at:
+                raise HdforceError("--rejoin-after needs --kill NODE@T")
+            rejoin = {j: (t + args.rejoin_after, t + args.rejoin_after + args.enable_after)
+                      for j, t in kill_at.items()}
         out = Path(args.out)
         metrics = execute_run(config, args.duration, out, mode=args.mode,
                               in_process=args.in_process,
                               window=tuple(args.window) if args.window else None,
                               bag=not args.no_bag, storage=args.storage,
                               progress=not args.quiet, stop_on_fault=args.stop_on_fault,
-                              kill_at=kill_at)
+                              kill_at=kill_at, hosts=args.hosts, cut_link_at=cuts,
+                              rejoin=rejoin)
         print(summary_table(metrics))
         print(f"metrics: {out / 'metrics.json'}")
         print(f"figures: {', '.join(metrics['figures'])}")

@@ -82,6 +82,16 @@ class RunOptions:
         (:mod:`hdforce.link_auth`); False runs them unauthenticated (the
         behaviour before; experiments). Set by the runner: ``link_key_file`` (the file, removed
         at the end of the run).
+    netns : NetnsPlan or None
+        Separate hosts (:mod:`hdforce.netns`): every node in its namespace of this plan (the
+        runner creates and removes them); across processes only.
+    cut_link_at : dict of str to float
+        Fault injection with ``netns``: node -> simulation time (s) at which its link is cut
+        (``eth0`` of its namespace set down).
+    rejoin : dict of str to tuple of float
+        Fault recovery (experiments, tests): joint -> (restart, enable) simulation times (s):
+        the runner restarts the joint's module with ``--rejoin`` at the first and calls the
+        bridge's ``/<joint>/enable`` from the second on (until it is granted).
     """
 
     config: Config
@@ -102,6 +112,9 @@ class RunOptions:
     kill_at: dict[str, float] = field(default_factory=dict)
     link_auth: bool = True
     link_key_file: Path | None = None
+    netns: Any = None
+    cut_link_at: dict[str, float] = field(default_factory=dict)
+    rejoin: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def recording_decimation(self) -> int:
@@ -139,6 +152,11 @@ class FaultLog:
         if injected:
             what += " (SIGKILL injected by the runner)"
         self.exits.append({"what": what, "node": node, "t": t, "response": ""})
+
+    def link_cut(self, node: str, t: float) -> None:
+        """The runner cut ``node``'s link (its namespace's ``eth0`` down) at ``t`` (s)."""
+        self.exits.append({"what": "link cut (eth0 of its namespace set down by the runner)",
+                           "node": node, "t": t, "response": ""})
 
     def merge(self, brakes: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """Every fault, with the bridge's brakes (``joint``, ``t``, ``why``) as responses.
@@ -224,6 +242,14 @@ def _module_args(opts: RunOptions, joint: str) -> list[str]:
     return args
 
 
+def _prefix(opts: RunOptions, node: str) -> list[str]:
+    if opts.netns is None:
+        return []
+    from hdforce.netns import exec_prefix
+
+    return exec_prefix(opts.netns, node)
+
+
 def _bridge_args(opts: RunOptions) -> list[str]:
     args = ["--config", opts.config.path, "--mode", opts.mode, "--duration",
             repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout)),
@@ -243,6 +269,63 @@ def run_graph(opts: RunOptions) -> RunResult:
     RunError
         A node failed to start, a child died before the end, or no sample was recorded.
     """
+    if opts.netns is None:
+        return _run_graph(opts)
+    if opts.in_process:
+        raise RunError("separate hosts (netns) need one process per node, not --in-process")
+    # The recorder (the monitor) runs in its own namespace, in a fresh process: Fast DDS in a
+    # process that already had a participant (e.g. the baseline run's) did not discover
+    # across the namespaces. SIGINT reaches it too (same process group); it cleans up and
+    # reports back.
+    import multiprocessing
+
+    mp = multiprocessing.get_context("spawn")
+    parent, child = mp.Pipe(duplex=False)
+    worker = mp.Process(target=_netns_worker, args=(opts, child), name="hdforce-recorder")
+    worker.start()
+    child.close()
+    try:
+        while True:
+            try:
+                if parent.poll(0.2):
+                    ok, value = parent.recv()
+                    break
+            except EOFError:
+                raise RunError(f"the recorder process exited with status {worker.exitcode} "
+                               f"without a result") from None
+            if not worker.is_alive() and not parent.poll(0.5):
+                raise RunError(f"the recorder process exited with status {worker.exitcode} "
+                               f"without a result")
+    except BaseException:
+        worker.join(20.0)           # it cleans up its children on the same SIGINT
+        if worker.is_alive():
+            worker.terminate()
+            worker.join(10.0)
+        raise
+    worker.join(30.0)
+    if not ok:
+        raise value
+    result: RunResult = value
+    return result
+
+
+def _netns_worker(opts: RunOptions, conn: Any) -> None:
+    from hdforce import netns
+
+    try:
+        with netns.entered(opts.netns.namespace("recorder")), \
+                netns.environ(netns.NAMESPACE_ENV):
+            result = _run_graph(opts)
+        conn.send((True, result))
+    except HdforceError as exc:
+        conn.send((False, RunError(str(exc))))
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent as one line
+        conn.send((False, RunError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
+
+
+def _run_graph(opts: RunOptions) -> RunResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -324,7 +407,7 @@ def run_graph(opts: RunOptions) -> RunResult:
                 if log_dir:
                     logs.append(out)
                 children.append((j, subprocess.Popen(
-                    [sys.executable, "-m", "hdforce.nodes.joint_module_main",
+                    [*_prefix(opts, j), sys.executable, "-m", "hdforce.nodes.joint_module_main",
                      *_module_args(opts, j)], env=env, stdout=out, stderr=subprocess.STDOUT)))
             # The modules' command and telemetry writers must be known to the monitor before
             # the first sample, or the bag misses the first answers.
@@ -347,7 +430,8 @@ def run_graph(opts: RunOptions) -> RunResult:
             if log_dir:
                 logs.append(out)
             bridge_proc = subprocess.Popen(
-                [sys.executable, "-m", "hdforce_sim.bridge_main", *_bridge_args(opts)],
+                [*_prefix(opts, "sim_bridge"), sys.executable, "-m", "hdforce_sim.bridge_main",
+                 *_bridge_args(opts)],
                 env=env, stdout=out, stderr=subprocess.STDOUT)
             children.append(("sim_bridge", bridge_proc))
             finished = lambda: bridge_proc.poll() is not None  # noqa: E731
@@ -359,6 +443,9 @@ def run_graph(opts: RunOptions) -> RunResult:
         if unknown:
             raise RunError(f"kill_at: unknown node(s) {', '.join(sorted(unknown))}")
         pending_kills = dict(opts.kill_at)
+        pending_cuts = dict(opts.cut_link_at)
+        if pending_cuts and (opts.netns is None or set(pending_cuts) - set(names)):
+            raise RunError("cut_link_at: needs netns and joint names")
         dead: set[str] = set()
         while not finished():
             if interrupted["flag"]:
@@ -371,6 +458,13 @@ def run_graph(opts: RunOptions) -> RunResult:
                         proc.kill()
                         proc.wait()
                         injected.add(name)
+            for name in [n for n, t in pending_cuts.items() if sim_t >= t]:
+                del pending_cuts[name]
+                from hdforce.netns import cut_link_command
+
+                subprocess.run(cut_link_command(opts.netns, name), check=True,
+                               capture_output=True, timeout=30)
+                fault_log.link_cut(name, sim_t)
             modules_alive = [c for c in children if c[0] != "sim_bridge" and c[0] not in dead]
             if opts.stop_on_fault:
                 _check_children(modules_alive, "before the end of the run", opts.log_dir)
