@@ -36,9 +36,9 @@ at its angle, the link stays on the harmonic drive's spring), its motor torque i
 the bridge goes on without it - never a hang. In real time the same happens to a module
 whose held command answers a sample older than ``max_command_age`` (simulation s, default
 20 ms): a controller acting on stale samples destabilizes the drive, so stale commands are a
-fault too. This is logged and counted (``timeouts``, and the joint is listed in
-``safe_state``). The module stays braked for the rest of the run: a command that comes later
-releases nothing and is counted as ``ignored_braked``.
+fault too; logged and counted (``timeouts``, the joint listed in ``safe_state``). A later
+command releases nothing (``ignored_braked``): only ``/<joint>/enable`` does, while the module
+answers again (:mod:`hdforce_sim.rejoin`; latched brake state on ``/<joint>/brake``).
 
 Bad input
 ---------
@@ -83,6 +83,7 @@ from hdforce.config import Config, load_config
 from hdforce.errors import ConfigError, SimulationError
 from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
 from hdforce_sim.physics import Physics
+from hdforce_sim.rejoin import RejoinControl
 
 MODES = ("lockstep", "realtime")
 #: Wall seconds between republications of an unanswered sample (lockstep).
@@ -280,7 +281,7 @@ class SimBridgeNode(Node):
         self.counters: dict[str, int] = {k: 0 for k in (
             "steps", "samples_published", "republished", "commands_accepted", "duplicates",
             *(f"rejected_{r}" for r in REJECT_REASONS), "saturated", "late", "missing",
-            "timeouts", "ignored_braked", "overruns")}
+            "timeouts", "ignored_braked", "overruns", "enabled")}
         self.on_finished: list[Callable[[SimBridgeNode], None]] = []
 
         # Publishers and subscriptions (no QoS event handlers: see common.QUIET_PUBLISHER)
@@ -306,7 +307,6 @@ class SimBridgeNode(Node):
                                      event_callbacks=common.QUIET_SUBSCRIPTION)
             for i, j in enumerate(self.names)]
         self._cmd_topics = [common.effort_command_topic(j) for j in self.names]
-
         # Preallocated messages (the stamp and values are rewritten each sample)
         self._clock_msg = Clock()
         self._msg_motor = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
@@ -318,6 +318,7 @@ class SimBridgeNode(Node):
         else:
             self.timer = self.create_timer(self.physics.control_period, self._realtime_tick)
         self.status_timer = self.create_timer(0.5, self.publish_status)
+        self.rejoin = RejoinControl(self)
         self.get_logger().info(
             f"{self.mode} bridge for {', '.join(self.names)}: control period "
             f"{self.physics.control_period * 1e3:g} ms, physics dt "
@@ -487,7 +488,7 @@ class SimBridgeNode(Node):
             return
         ns = common.stamp_ns(msg)
         if self.braked[i]:
-            self.counters["ignored_braked"] += 1
+            self.rejoin.braked_command(i, ns, value)
             return
         if self.mode == "lockstep":
             self._lockstep_command(i, ns, value)
@@ -506,10 +507,10 @@ class SimBridgeNode(Node):
         self.faults.append({"joint": self.names[i], "t": common.ns_to_seconds(self.stamp_ns),
                             "why": why})
         self.counters["timeouts"] += 1
+        self.rejoin.publish(i)
         self.get_logger().error(
-            f"{self.names[i]}: {why}; safe state at t = "
-            f"{common.ns_to_seconds(self.stamp_ns):.3f} s: brake engaged, motor torque 0, "
-            f"braked for the rest of the run")
+            f"{self.names[i]}: {why}; safe state at t = {common.ns_to_seconds(self.stamp_ns):.3f}"
+            f" s: brake engaged, motor torque 0, until /{self.names[i]}/enable")
 
     # -----------------------------------------------------------------------------------------
     # Lockstep
@@ -572,8 +573,7 @@ class SimBridgeNode(Node):
         pubs = [self.pub_clock, self.pub_status]
         if self.publish_ground_truth:
             pubs += [self.pub_joint_truth, self.pub_drive_truth, self.pub_drive_parts,
-                     self.pub_tau_c, self.pub_f,
-                     self.pub_contact, self.pub_ee]
+                     self.pub_tau_c, self.pub_f, self.pub_contact, self.pub_ee]
         if any(p.get_subscription_count() < 1 for p in pubs):
             return False
         return all(p.get_subscription_count() >= 2 for p in [*self.pub_motor, *self.pub_link])

@@ -30,7 +30,7 @@ module's measurement), see :class:`LocalNominalModel`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import scipy.linalg
@@ -294,6 +294,41 @@ class JointModuleLaw:
         self.reference.reset()
         self.link_observer.reset()
         self.motor_observer.reset()
+
+    def resync(self, sample: ModuleSample, dt: float) -> ModuleCommand:
+        """Bumpless (re)start on ``sample`` (a module joining a running graph, or held).
+
+        Every state is reset, the velocity observers start at the sample's angles (at rest),
+        and the force-loop integral z_τ is initialized so that the command is the *holding
+        torque* ``τ̂ / N`` (motor side): the torque that keeps a braked rotor where the brake
+        holds it, so that releasing the brake moves nothing. The next :meth:`update` continues
+        from this state. Without force control (or with ``paper_literal``) there is no
+        integral to initialize: only the returned command is the holding torque.
+
+        Parameters
+        ----------
+        sample : ModuleSample
+            Finite values; any stamp (the running graph's time).
+        dt : float
+            As :meth:`update`.
+        """
+        self.reset()
+        self.link_observer.reset(sample.link_angle)
+        self.motor_observer.reset(sample.motor_angle)
+        N = self.gear_ratio
+        hold = 0.0
+        for _ in range(2):   # τ̂ depends (weakly) on the wave generator's torque τ̂ / N
+            hold = self.estimator.estimate(sample.motor_angle, sample.link_angle, hold).tau / N
+        hold = max(-self.torque_limit, min(self.torque_limit, hold))
+        self.last_motor_torque = hold
+        cmd = self.update(sample, dt)
+        if self.force_control and self.law == "project" and not cmd.telemetry.saturated:
+            self.z_tau += (hold - cmd.motor_torque) * N / (1.0 + self.K_T)
+        self.last_motor_torque = hold
+        tele = replace(cmd.telemetry, motor_torque=hold, z_tau=self.z_tau)
+        cmd = ModuleCommand(stamp=cmd.stamp, motor_torque=hold, telemetry=tele)
+        self.last_command = cmd
+        return cmd
 
     def _discretize(self, dt: float) -> None:
         """Zero-order-hold discretization of (A_c, B_c) for step ``dt`` (cached)."""

@@ -134,6 +134,26 @@ def effort_command_topic(joint: str) -> str:
 # Stamps (integer nanoseconds)
 
 
+def brake_topic(joint: str) -> str:
+    """``/<joint>/brake``: the bridge's brake state of the module (JointState, ``position[0]``
+    1.0 engaged / 0.0 released, stamped with the sample from which it holds; tagged with the
+    link key; latched: :data:`LATCHED_QOS`)."""
+    return f"/{joint}/brake"
+
+
+def enable_service(joint: str) -> str:
+    """``/<joint>/enable`` (std_srvs/Trigger, at the bridge): release a braked module that
+    answers again."""
+    return f"/{joint}/enable"
+
+
+#: The brake state: reliable, transient local, keep last 1 (a module that joins later gets the
+#: latest state).
+LATCHED_QOS = QoSProfile(  # type: ignore[no-untyped-call]
+    reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
 def seconds_to_ns(seconds: float) -> int:
     """Nearest integer nanoseconds of ``seconds`` (s)."""
     return round(seconds * NS_PER_S)

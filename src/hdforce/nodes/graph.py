@@ -145,6 +145,11 @@ class FaultLog:
 
     def __init__(self) -> None:
         self.exits: list[dict[str, Any]] = []
+        self.notes: dict[str, list[str]] = {}
+
+    def note(self, node: str, text: str) -> None:
+        """What was done later about ``node``'s fault (a restart, an enable)."""
+        self.notes.setdefault(node, []).append(text)
 
     def process_exit(self, node: str, status: int | None, t: float, injected: bool) -> None:
         """A child process ``node`` exited with ``status`` at simulation time ``t`` (s)."""
@@ -177,6 +182,8 @@ class FaultLog:
             else:
                 entry["response"] = ("not braked: the run ended before the bridge's command "
                                      "timeout" if e["node"] != "sim_bridge" else "run stopped")
+            if e["node"] in self.notes:
+                entry["response"] += "; " + "; ".join(self.notes.pop(e["node"]))
             out.append(entry)
         for k, b in enumerate(brakes):
             if k not in used:
@@ -275,7 +282,7 @@ def run_graph(opts: RunOptions) -> RunResult:
         raise RunError("separate hosts (netns) need one process per node, not --in-process")
     # The recorder (the monitor) runs in its own namespace, in a fresh process: Fast DDS in a
     # process that already had a participant (e.g. the baseline run's) did not discover
-    # across the namespaces. SIGINT reaches it too (same process group); it cleans up and
+    # across the namespaces. On an interruption here it gets SIGINT, stops its children and
     # reports back.
     import multiprocessing
 
@@ -297,7 +304,9 @@ def run_graph(opts: RunOptions) -> RunResult:
                 raise RunError(f"the recorder process exited with status {worker.exitcode} "
                                f"without a result")
     except BaseException:
-        worker.join(20.0)           # it cleans up its children on the same SIGINT
+        if worker.is_alive() and worker.pid is not None:
+            os.kill(worker.pid, signal.SIGINT)   # it stops and cleans up its children
+        worker.join(20.0)
         if worker.is_alive():
             worker.terminate()
             worker.join(10.0)
@@ -437,13 +446,17 @@ def _run_graph(opts: RunOptions) -> RunResult:
             finished = lambda: bridge_proc.poll() is not None  # noqa: E731
             processes = len(children)
         progress = _Progress(opts.duration, opts.progress)
-        if opts.kill_at and opts.in_process:
+        if (opts.kill_at or opts.rejoin) and opts.in_process:
             raise RunError("fault injection (kill_at) needs one process per node")
         unknown = set(opts.kill_at) - {c[0] for c in children}
         if unknown:
             raise RunError(f"kill_at: unknown node(s) {', '.join(sorted(unknown))}")
         pending_kills = dict(opts.kill_at)
         pending_cuts = dict(opts.cut_link_at)
+        from hdforce.nodes.rejoin_runner import Rejoiner
+
+        rejoin = Rejoiner(opts.rejoin, monitor, fault_log.note,
+                          lambda name: _start_rejoin(opts, name, logs))
         if pending_cuts and (opts.netns is None or set(pending_cuts) - set(names)):
             raise RunError("cut_link_at: needs netns and joint names")
         dead: set[str] = set()
@@ -475,6 +488,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
                     print(f"hdforce: fault: {name} exited with status {proc.returncode} at "
                           f"t = {sim_t:.3f} s; the bridge brakes it and the run goes on",
                           file=sys.stderr)
+            rejoin.step(sim_t, children, dead)
             executor.spin_once(timeout_sec=0.05)
             if opts.probe is not None:
                 opts.probe(monitor)
@@ -513,6 +527,11 @@ def _run_graph(opts: RunOptions) -> RunResult:
         brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)
         faults = fault_log.merge(brakes)
         loop["faults"] = len(faults)
+        if opts.rejoin:
+            loop["rejoin"] = {j: {"restarted_t": rejoin.restarted_at.get(j, math.nan),
+                                  "enabled_t": rejoin.enabled_at.get(j, math.nan),
+                                  "enable_refused": rejoin.refused.get(j, 0)}
+                              for j in opts.rejoin}
         monitor.set_loop(loop)
         return RunResult(record=record, loop=loop, status=status,
                          bag_path=opts.bag_path, faults=faults)
@@ -543,6 +562,19 @@ def _run_graph(opts: RunOptions) -> RunResult:
             import shutil
 
             shutil.rmtree(key_dir, ignore_errors=True)
+
+
+def _start_rejoin(opts: RunOptions, name: str, logs: list[Any]) -> subprocess.Popen[bytes]:
+    """Start joint ``name``'s module again, with ``--rejoin`` (log ``<name>.rejoin.log``)."""
+    args = _module_args(opts, name)
+    k = args.index("--ros-args")
+    out: Any = subprocess.DEVNULL
+    if opts.log_dir is not None:
+        out = open(opts.log_dir / f"{name}.rejoin.log", "wb")
+        logs.append(out)
+    return subprocess.Popen([*_prefix(opts, name), sys.executable, "-m",
+                             "hdforce.nodes.joint_module_main", *args[:k], "--rejoin", *args[k:]],
+                            env=child_env(), stdout=out, stderr=subprocess.STDOUT)
 
 
 def _check_children(children: list[tuple[str, subprocess.Popen[bytes]]], when: str,

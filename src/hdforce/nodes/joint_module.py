@@ -26,6 +26,16 @@ and every command is tagged (:mod:`hdforce.link_auth`). The encoder
 subscriptions keep 1000 messages and each callback drains its queue, so a foreign flood cannot
 evict the real sample.
 
+Brake and rejoin: the node follows its brake state on ``/<joint>/brake`` (latched, tagged by
+the bridge). While the bridge holds the module braked, its commands are ignored, so the node
+does not run its law (that would wind up its integrators against a held rotor): it answers
+each sample with :meth:`~hdforce.control_law.JointModuleLaw.resync` (every state restarted on
+the sample, the command the holding torque τ̂/N). From the sample at which the brake is
+released (``/<joint>/enable`` at the bridge) the law runs on from there: bumpless. With the
+parameter ``rejoin`` (``hdforce-joint-module --rejoin``: a module restarted in a running
+graph) the node starts held, on whatever stamp the running graph is at, until the bridge says
+its brake is released.
+
 Telemetry (``/<joint>/telemetry``, sensor_msgs/JointState): ``name`` lists the fields of
 :class:`hdforce.control_law.ModuleTelemetry` and ``position`` holds their values, stamped with
 the sample.
@@ -53,10 +63,12 @@ from hdforce.gains import load_gains
 from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
 from hdforce.ros_common import (
     CONTROL_QOS,
+    LATCHED_QOS,
     NS_PER_S,
     QUIET_PUBLISHER,
     QUIET_SUBSCRIPTION,
     TRUTH_QOS,
+    brake_topic,
     effort_command_topic,
     effort_message,
     link_encoder_topic,
@@ -129,6 +141,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self.declare_parameter("link_key_file", "", ParameterDescriptor(
             description="The run's link key (hex, owner-only file): encoder samples must carry "
                         "the bridge's tag and commands are tagged; empty: no authentication"))
+        self.declare_parameter("rejoin", False, ParameterDescriptor(
+            description="Join a running graph: hold (bumpless) until the bridge releases the "
+                        "module's brake", read_only=True))
         self.config: Config | None = None
         self.law: JointModuleLaw | None = None
         self.joint = joint
@@ -151,6 +166,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._auth: LinkAuth | None = None
         self._auth_log = -math.inf
         self._topics = ("", "", "")
+        self._hold = False
+        self._release_ns = -1
+        self.held_samples = 0
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -206,6 +224,8 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                                      BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
             self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
                                      BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+            self.create_subscription(JointState, brake_topic(joint), self._on_brake,
+                                     LATCHED_QOS, event_callbacks=QUIET_SUBSCRIPTION),
         ]
         # No default QoS event handlers: they sit in every wait set and cost a third of the
         # executor's time at 1 kHz (measured by the bridge's author).
@@ -228,6 +248,8 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._last_ns = -1
         self._last_cmd_msg = None
         self._last_torque = 0.0
+        self._hold = bool(self.get_parameter("rejoin").value)
+        self._release_ns = -1
         self._active = True
         return super().on_activate(state)  # type: ignore[no-any-return]
 
@@ -258,7 +280,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         return (f"{self.joint}: answered {self.answered} samples; rejected non-finite "
                 f"{c.non_finite}, backwards {c.backwards}, missing partner "
                 f"{c.missing_partner}, wrong joint {c.wrong_joint}, unauthenticated "
-                f"{c.unauthenticated}; repeated {c.repeated}")
+                f"{c.unauthenticated}; repeated {c.repeated}; held {self.held_samples}")
 
     # ------------------------------------------------------------------------- samples
 
@@ -320,6 +342,25 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             self._link = half
         self._try_pair()
 
+    def _on_brake(self, msg: JointState) -> None:
+        """The bridge's brake state of this module: engaged -> hold; released at stamp r ->
+        the law runs from sample r on."""
+        if self._auth is not None and not self._auth.verify(msg, brake_topic(self.joint)):
+            self.counters.unauthenticated += 1
+            return
+        if list(msg.name) != [self.joint] or len(msg.position) != 1 or \
+                not math.isfinite(msg.position[0]):
+            self.counters.wrong_joint += 1
+            return
+        engaged = msg.position[0] != 0.0
+        if engaged != self._hold:
+            self.get_logger().warning(
+                f"{self.joint}: brake {'engaged' if engaged else 'released'} at "
+                f"{stamp_ns(msg)} ns: {'holding' if engaged else 'running the law'}")
+        self._hold = engaged
+        if not engaged:
+            self._release_ns = stamp_ns(msg)
+
     def _missing(self) -> None:
         self.counters.missing_partner += 1
         self.get_logger().warning(f"{self.joint}: a sample lost its partner encoder message",
@@ -354,7 +395,11 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             return
         assert self.law is not None
         try:
-            cmd = self.law.update(sample, self._period)
+            if self._hold or ns < self._release_ns:
+                self.held_samples += 1
+                cmd = self.law.resync(sample, self._period)
+            else:
+                cmd = self.law.update(sample, self._period)
         except (ValueError, ArithmeticError) as exc:
             # e.g. a reference that cannot reach the surface: hold the last safe torque
             self.counters.law_errors += 1

@@ -1,7 +1,7 @@
 """``hdforce-joint-module``: run one joint module's lifecycle node in its own process.
 
     hdforce-joint-module --config CONFIG --joint joint1 [--gains G.yaml] [--baseline B.npz]
-                         [--free-space] [--no-autostart] [--link-key-file KEY]
+                         [--free-space] [--no-autostart] [--link-key-file KEY] [--rejoin]
                          [--ros-args ...]
 
 By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
@@ -13,6 +13,7 @@ config, gains_file, baseline_file, free_space, telemetry_decimation). Exits 0 on
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import signal
 import sys
@@ -48,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--link-key-file", default="",
                         help="the run's link key: accept only encoder samples tagged with it "
                              "and tag the commands (docs/threat_model.md)")
+    parser.add_argument("--rejoin", action="store_true",
+                        help="join a running graph: synchronize on its samples, hold "
+                             "(bumpless) until the bridge's /<joint>/enable releases the brake")
     args = parser.parse_args(args_in)
     if args.joint and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", args.joint):
         print(f"hdforce-joint-module: --joint {args.joint!r}: a joint name is letters, digits "
@@ -60,7 +64,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = {"flag": False}
 
     def _stop(signum: int, frame: FrameType | None) -> None:
+        # A second signal, or a shutdown that hangs (DDS teardown with the peers gone) for
+        # 5 s, ends the process anyway: a module must never outlive a SIGTERM.
+        if stop["flag"]:
+            os._exit(128 + signum)
         stop["flag"] = True
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(5)
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
@@ -68,10 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         try:
-            overrides = []
-            if args.link_key_file:
-                from rclpy.parameter import Parameter
+            from rclpy.parameter import Parameter
 
+            overrides = [Parameter("rejoin", value=True)] if args.rejoin else []
+            if args.link_key_file:
                 overrides.append(Parameter("link_key_file", value=args.link_key_file))
             node = JointModuleNode(args.joint, args.config, args.gains, args.baseline,
                                    args.free_space, parameter_overrides=overrides)
