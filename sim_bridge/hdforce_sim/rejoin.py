@@ -17,15 +17,12 @@ holding torque, without winding up its integrators, while its commands are ignor
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from hdforce import ros_common as common
-
-if TYPE_CHECKING:
-    from hdforce_sim.bridge_node import SimBridgeNode
 
 #: Most control periods a braked module's latest command may lag the current sample and
 #: still count as answering.
@@ -41,7 +38,7 @@ class RejoinControl:
         The bridge (its publishers, counters and braking state are used directly).
     """
 
-    def __init__(self, bridge: SimBridgeNode) -> None:
+    def __init__(self, bridge: Any) -> None:   # a SimBridgeNode (no import: no cycle)
         self.bridge = bridge
         n = bridge.n
         self.answer_wall = [-1.0] * n     # wall time of a braked module's latest command
@@ -80,7 +77,8 @@ class RejoinControl:
             return "no valid command of it since it was braked"
         age = time.monotonic() - self.answer_wall[i]
         if age > b.command_timeout:
-            return f"its last command came {age:.1f} s ago (command timeout {b.command_timeout:g} s)"
+            return (f"its last command came {age:.1f} s ago (command timeout "
+                    f"{b.command_timeout:g} s)")
         lag = (b.stamp_ns - self.answer_ns[i]) // b.period_ns
         if lag > MAX_LAG:
             return f"its commands answer samples {lag} control periods old (at most {MAX_LAG})"

@@ -328,7 +328,7 @@ def _netns_worker(opts: RunOptions, conn: Any) -> None:
         conn.send((True, result))
     except HdforceError as exc:
         conn.send((False, RunError(str(exc))))
-    except BaseException as exc:  # noqa: BLE001 - reported to the parent as one line
+    except BaseException as exc:  # reported to the parent as one line
         conn.send((False, RunError(f"{type(exc).__name__}: {exc}")))
     finally:
         conn.close()
