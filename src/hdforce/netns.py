@@ -177,7 +177,22 @@ def _run(cmd: list[str]) -> None:
 
 
 def teardown(plan: NetnsPlan) -> list[str]:
-    """Remove what exists of the run's namespaces; the ones that could not be removed."""
+    """Remove what exists of the run's namespaces; the ones that could not be removed.
+
+    A process still running in one of them (an orphan of a runner that was killed) is sent
+    SIGKILL first: it was started by this run, and would keep the namespace alive unnamed.
+    """
+    existing = set(list_namespaces())
+    for ns in plan.all_namespaces:
+        if ns not in existing:
+            continue
+        out = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True,
+                             check=False, timeout=30)
+        for pid in out.stdout.split():
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except (ValueError, ProcessLookupError, PermissionError):
+                pass
     left: list[str] = []
     for cmd in teardown_commands(plan):
         p = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=30)

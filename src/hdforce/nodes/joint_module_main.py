@@ -6,8 +6,10 @@
 
 By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
 for a lifecycle manager. ``--ros-args --params-file P.yaml`` works as usual (parameters: joint,
-config, gains_file, baseline_file, free_space, telemetry_decimation). Exits 0 on SIGINT/SIGTERM,
-2 with one line when the configuration, gains or baseline are bad.
+config, gains_file, baseline_file, free_space, telemetry_decimation, rejoin). Exits 0 on
+SIGINT/SIGTERM (at the latest 10 s after it, even when the shutdown hangs; at once on a second
+signal), 2 with one line when the configuration, gains or baseline are bad. ``--rejoin``: join a
+running graph (:mod:`hdforce.nodes.joint_module`, "Brake and rejoin").
 """
 
 from __future__ import annotations
@@ -65,12 +67,12 @@ def main(argv: list[str] | None = None) -> int:
 
     def _stop(signum: int, frame: FrameType | None) -> None:
         # A second signal, or a shutdown that hangs (DDS teardown with the peers gone) for
-        # 5 s, ends the process anyway: a module must never outlive a SIGTERM.
+        # 10 s, ends the process anyway: a module must never outlive a SIGTERM.
         if stop["flag"]:
             os._exit(128 + signum)
         stop["flag"] = True
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
-        signal.alarm(5)
+        signal.alarm(10)
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
