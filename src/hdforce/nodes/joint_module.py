@@ -5,7 +5,8 @@
 
 * **configure** loads the configuration, the module's gains (``gains_file`` or a fresh synthesis)
   and, for a constrained run, the free-space baseline; it creates the subscriptions to
-  ``/<joint>/motor_encoder`` and ``/<joint>/link_encoder`` (and nothing else of the robot), the
+  ``/<joint>/motor_encoder``, ``/<joint>/link_encoder`` and its brake state ``/<joint>/brake``
+  (and nothing else of the robot), the
   command publisher ``/<joint>/effort_command`` and the telemetry publisher ``/<joint>/telemetry``.
 * **activate** resets the law's state; from then on every complete sample is answered.
 * **deactivate** stops commanding (samples are ignored; the bridge's timeout puts the module into
