@@ -102,7 +102,7 @@ def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> N
     _check_tracking(m, 1.5)
     allowed_extra = {"/parameter_events", "/clock"}
     for j in cfg.joint_names:
-        own = {f"/{j}/motor_encoder", f"/{j}/link_encoder", f"/{j}/brake"}
+        own = {f"/{j}/motor_encoder", f"/{j}/link_encoder"}
         assert own <= seen.get(j, set()), (j, seen.get(j), sorted(nodes))
         assert seen[j] - own <= allowed_extra, (j, seen[j])
     assert np.isfinite(m["loop"]["real_time_factor"])

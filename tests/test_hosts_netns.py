@@ -1,6 +1,6 @@
 """Tier 3: separate hosts on one machine (``--hosts netns``, :mod:`hdforce.netns`).
 
-Every node of a lockstep run of configuration a runs in a network namespace of its own (veth
+Every node of a lockstep run (1.5 s) of configuration a runs in a network namespace of its own (veth
 pairs to a Linux bridge in the run's switch namespace, SUBNET discovery inside): the run's
 figures equal a localhost run's bit for bit, and the namespaces are gone afterwards, also
 after Ctrl-C. A cut link (``eth0`` of joint2's namespace set down) is a fault like a dead
@@ -23,7 +23,7 @@ from conftest import ros_env
 
 from hdforce.config import Config, load_config
 
-DURATION = 2.0
+DURATION = 1.5
 WINDOW = (0.5, DURATION)
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0, reason="ip netns needs root")

@@ -183,9 +183,8 @@ def test_subscribes_to_its_own_encoders_only(ros_context: Any, baseline_file: Pa
     node, bridge, _ex = _setup(ros_context, baseline_file)
     topics = {name for name, _ in node.get_subscriber_names_and_types_by_node(
         node.get_name(), node.get_namespace())}
-    # its own encoders and its own brake state (the bridge's brake on this module)
-    assert topics <= {"/joint1/motor_encoder", "/joint1/link_encoder", "/joint1/brake",
-                      "/parameter_events", "/clock"}
+    assert topics <= {"/joint1/motor_encoder", "/joint1/link_encoder", "/parameter_events",
+                      "/clock"}
     assert {"/joint1/motor_encoder", "/joint1/link_encoder"} <= topics
     node.destroy_node()
     bridge.node.destroy_node()

@@ -19,8 +19,8 @@ two runs never share a name or an address:
 
 The command builders are plain functions of a :class:`NetnsPlan`; :func:`namespaces` is the
 context manager that runs them and owns the teardown (also on an exception, Ctrl-C or
-SIGTERM); :func:`entered` moves the calling thread into a namespace (the recorder runs inside
-the runner's own process).
+SIGTERM); :func:`entered` moves the calling thread into a namespace (the recorder runs in a
+fresh process of the runner, moved into its namespace).
 """
 
 from __future__ import annotations

@@ -280,6 +280,8 @@ def run_graph(opts: RunOptions) -> RunResult:
         return _run_graph(opts)
     if opts.in_process:
         raise RunError("separate hosts (netns) need one process per node, not --in-process")
+    if opts.probe is not None:
+        raise RunError("separate hosts (netns): no probe (the monitor runs in another process)")
     # The recorder (the monitor) runs in its own namespace, in a fresh process: Fast DDS in a
     # process that already had a participant (e.g. the baseline run's) did not discover
     # across the namespaces. On an interruption here it gets SIGINT, stops its children and

@@ -5,8 +5,8 @@
 
 * **configure** loads the configuration, the module's gains (``gains_file`` or a fresh synthesis)
   and, for a constrained run, the free-space baseline; it creates the subscriptions to
-  ``/<joint>/motor_encoder``, ``/<joint>/link_encoder`` and its brake state ``/<joint>/brake``
-  (and nothing else of the robot), the
+  ``/<joint>/motor_encoder`` and ``/<joint>/link_encoder`` (with ``rejoin`` also its brake
+  state ``/<joint>/brake``; nothing else of the robot), the
   command publisher ``/<joint>/effort_command`` and the telemetry publisher ``/<joint>/telemetry``.
 * **activate** resets the law's state; from then on every complete sample is answered.
 * **deactivate** stops commanding (samples are ignored; the bridge's timeout puts the module into
@@ -27,15 +27,17 @@ and every command is tagged (:mod:`hdforce.link_auth`). The encoder
 subscriptions keep 1000 messages and each callback drains its queue, so a foreign flood cannot
 evict the real sample.
 
-Brake and rejoin: the node follows its brake state on ``/<joint>/brake`` (latched, tagged by
-the bridge). While the bridge holds the module braked, its commands are ignored, so the node
-does not run its law (that would wind up its integrators against a held rotor): it answers
-each sample with :meth:`~hdforce.control_law.JointModuleLaw.resync` (every state restarted on
-the sample, the command the holding torque τ̂/N). From the sample at which the brake is
-released (``/<joint>/enable`` at the bridge) the law runs on from there: bumpless. With the
-parameter ``rejoin`` (``hdforce-joint-module --rejoin``: a module restarted in a running
-graph) the node starts held, on whatever stamp the running graph is at, until the bridge says
-its brake is released.
+Rejoin: with the parameter ``rejoin`` (``hdforce-joint-module --rejoin``: a module restarted
+in a running graph) the node follows its brake state on ``/<joint>/brake`` (latched, tagged by
+the bridge) and starts held, on whatever stamp the running graph is at. While the bridge holds
+the module braked its commands are ignored, so the node does not run its law (that would wind
+up its integrators against a held rotor): it answers each sample with
+:meth:`~hdforce.control_law.JointModuleLaw.resync` (every state restarted on the sample, the
+command the holding torque τ̂/N). From the sample at which the brake is released
+(``/<joint>/enable`` at the bridge) the law runs on from there: bumpless. A module started
+without ``rejoin`` does not subscribe to its brake state (its law runs on every sample, so a
+recorded run re-drives bit for bit even with a brake); enabling such a module after a brake
+releases a wound-up law: restart it with ``--rejoin`` instead.
 
 Telemetry (``/<joint>/telemetry``, sensor_msgs/JointState): ``name`` lists the fields of
 :class:`hdforce.control_law.ModuleTelemetry` and ``position`` holds their values, stamped with
@@ -225,9 +227,11 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                                      BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
             self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
                                      BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
-            self.create_subscription(JointState, brake_topic(joint), self._on_brake,
-                                     LATCHED_QOS, event_callbacks=QUIET_SUBSCRIPTION),
         ]
+        if self.get_parameter("rejoin").value:
+            self._subs.append(self.create_subscription(
+                JointState, brake_topic(joint), self._on_brake, LATCHED_QOS,
+                event_callbacks=QUIET_SUBSCRIPTION))
         # No default QoS event handlers: they sit in every wait set and cost a third of the
         # executor's time at 1 kHz (measured by the bridge's author).
         self._cmd_pub = self.create_lifecycle_publisher(
