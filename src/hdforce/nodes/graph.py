@@ -85,6 +85,16 @@ class RunOptions:
     calibration_file : Path or None
         ``hdforce identify``'s output, overlaid on every module's nominal parameters
         (``config`` must already carry it: :func:`hdforce.calibration.apply_calibration`).
+    netns : NetnsPlan or None
+        Separate hosts (:mod:`hdforce.netns`): every node in its namespace of this plan (the
+        runner creates and removes them); across processes only.
+    cut_link_at : dict of str to float
+        Fault injection with ``netns``: node -> simulation time (s) at which its link is cut
+        (``eth0`` of its namespace set down).
+    rejoin : dict of str to tuple of float
+        Fault recovery (experiments, tests): joint -> (restart, enable) simulation times (s):
+        the runner restarts the joint's module with ``--rejoin`` at the first and calls the
+        bridge's ``/<joint>/enable`` from the second on (until it is granted).
     """
 
     config: Config
@@ -106,6 +116,9 @@ class RunOptions:
     link_auth: bool = True
     link_key_file: Path | None = None
     calibration_file: Path | None = None
+    netns: Any = None
+    cut_link_at: dict[str, float] = field(default_factory=dict)
+    rejoin: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def recording_decimation(self) -> int:
@@ -136,6 +149,11 @@ class FaultLog:
 
     def __init__(self) -> None:
         self.exits: list[dict[str, Any]] = []
+        self.notes: dict[str, list[str]] = {}
+
+    def note(self, node: str, text: str) -> None:
+        """What was done later about ``node``'s fault (a restart, an enable)."""
+        self.notes.setdefault(node, []).append(text)
 
     def process_exit(self, node: str, status: int | None, t: float, injected: bool) -> None:
         """A child process ``node`` exited with ``status`` at simulation time ``t`` (s)."""
@@ -143,6 +161,11 @@ class FaultLog:
         if injected:
             what += " (SIGKILL injected by the runner)"
         self.exits.append({"what": what, "node": node, "t": t, "response": ""})
+
+    def link_cut(self, node: str, t: float) -> None:
+        """The runner cut ``node``'s link (its namespace's ``eth0`` down) at ``t`` (s)."""
+        self.exits.append({"what": "link cut (eth0 of its namespace set down by the runner)",
+                           "node": node, "t": t, "response": ""})
 
     def merge(self, brakes: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """Every fault, with the bridge's brakes (``joint``, ``t``, ``why``) as responses.
@@ -163,6 +186,8 @@ class FaultLog:
             else:
                 entry["response"] = ("not braked: the run ended before the bridge's command "
                                      "timeout" if e["node"] != "sim_bridge" else "run stopped")
+            if e["node"] in self.notes:
+                entry["response"] += "; " + "; ".join(self.notes.pop(e["node"]))
             out.append(entry)
         for k, b in enumerate(brakes):
             if k not in used:
@@ -230,6 +255,14 @@ def _module_args(opts: RunOptions, joint: str) -> list[str]:
     return args
 
 
+def _prefix(opts: RunOptions, node: str) -> list[str]:
+    if opts.netns is None:
+        return []
+    from hdforce.netns import exec_prefix
+
+    return exec_prefix(opts.netns, node)
+
+
 def _bridge_args(opts: RunOptions) -> list[str]:
     args = ["--config", opts.config.path, "--mode", opts.mode, "--duration",
             repr(float(opts.duration)), "--startup-timeout", repr(float(opts.startup_timeout)),
@@ -249,6 +282,67 @@ def run_graph(opts: RunOptions) -> RunResult:
     RunError
         A node failed to start, a child died before the end, or no sample was recorded.
     """
+    if opts.netns is None:
+        return _run_graph(opts)
+    if opts.in_process:
+        raise RunError("separate hosts (netns) need one process per node, not --in-process")
+    if opts.probe is not None:
+        raise RunError("separate hosts (netns): no probe (the monitor runs in another process)")
+    # The recorder (the monitor) runs in its own namespace, in a fresh process: Fast DDS in a
+    # process that already had a participant (e.g. the baseline run's) did not discover
+    # across the namespaces. On an interruption here it gets SIGINT, stops its children and
+    # reports back.
+    import multiprocessing
+
+    mp = multiprocessing.get_context("spawn")
+    parent, child = mp.Pipe(duplex=False)
+    worker = mp.Process(target=_netns_worker, args=(opts, child), name="hdforce-recorder")
+    worker.start()
+    child.close()
+    try:
+        while True:
+            try:
+                if parent.poll(0.2):
+                    ok, value = parent.recv()
+                    break
+            except EOFError:
+                raise RunError(f"the recorder process exited with status {worker.exitcode} "
+                               f"without a result") from None
+            if not worker.is_alive() and not parent.poll(0.5):
+                raise RunError(f"the recorder process exited with status {worker.exitcode} "
+                               f"without a result")
+    except BaseException:
+        if worker.is_alive() and worker.pid is not None:
+            os.kill(worker.pid, signal.SIGINT)   # it stops and cleans up its children
+        worker.join(20.0)
+        if worker.is_alive():
+            worker.terminate()
+            worker.join(10.0)
+        raise
+    worker.join(30.0)
+    if not ok:
+        raise value
+    result: RunResult = value
+    return result
+
+
+def _netns_worker(opts: RunOptions, conn: Any) -> None:
+    from hdforce import netns
+
+    try:
+        with netns.entered(opts.netns.namespace("recorder")), \
+                netns.environ(netns.NAMESPACE_ENV):
+            result = _run_graph(opts)
+        conn.send((True, result))
+    except HdforceError as exc:
+        conn.send((False, RunError(str(exc))))
+    except BaseException as exc:  # reported to the parent as one line
+        conn.send((False, RunError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
+
+
+def _run_graph(opts: RunOptions) -> RunResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -332,7 +426,7 @@ def run_graph(opts: RunOptions) -> RunResult:
                 if log_dir:
                     logs.append(out)
                 children.append((j, subprocess.Popen(
-                    [sys.executable, "-m", "hdforce.nodes.joint_module_main",
+                    [*_prefix(opts, j), sys.executable, "-m", "hdforce.nodes.joint_module_main",
                      *_module_args(opts, j)], env=env, stdout=out, stderr=subprocess.STDOUT)))
             # The modules' command and telemetry writers must be known to the monitor before
             # the first sample, or the bag misses the first answers.
@@ -355,18 +449,26 @@ def run_graph(opts: RunOptions) -> RunResult:
             if log_dir:
                 logs.append(out)
             bridge_proc = subprocess.Popen(
-                [sys.executable, "-m", "hdforce_sim.bridge_main", *_bridge_args(opts)],
+                [*_prefix(opts, "sim_bridge"), sys.executable, "-m", "hdforce_sim.bridge_main",
+                 *_bridge_args(opts)],
                 env=env, stdout=out, stderr=subprocess.STDOUT)
             children.append(("sim_bridge", bridge_proc))
             finished = lambda: bridge_proc.poll() is not None  # noqa: E731
             processes = len(children)
         progress = _Progress(opts.duration, opts.progress)
-        if opts.kill_at and opts.in_process:
+        if (opts.kill_at or opts.rejoin) and opts.in_process:
             raise RunError("fault injection (kill_at) needs one process per node")
         unknown = set(opts.kill_at) - {c[0] for c in children}
         if unknown:
             raise RunError(f"kill_at: unknown node(s) {', '.join(sorted(unknown))}")
         pending_kills = dict(opts.kill_at)
+        pending_cuts = dict(opts.cut_link_at)
+        from hdforce.nodes.rejoin_runner import Rejoiner
+
+        rejoin = Rejoiner(opts.rejoin, monitor, fault_log.note,
+                          lambda name: _start_rejoin(opts, name, logs))
+        if pending_cuts and (opts.netns is None or set(pending_cuts) - set(names)):
+            raise RunError("cut_link_at: needs netns and joint names")
         dead: set[str] = set()
         while not finished():
             if interrupted["flag"]:
@@ -379,6 +481,13 @@ def run_graph(opts: RunOptions) -> RunResult:
                         proc.kill()
                         proc.wait()
                         injected.add(name)
+            for name in [n for n, t in pending_cuts.items() if sim_t >= t]:
+                del pending_cuts[name]
+                from hdforce.netns import cut_link_command
+
+                subprocess.run(cut_link_command(opts.netns, name), check=True,
+                               capture_output=True, timeout=30)
+                fault_log.link_cut(name, sim_t)
             modules_alive = [c for c in children if c[0] != "sim_bridge" and c[0] not in dead]
             if opts.stop_on_fault:
                 _check_children(modules_alive, "before the end of the run", opts.log_dir)
@@ -389,6 +498,7 @@ def run_graph(opts: RunOptions) -> RunResult:
                     print(f"hdforce: fault: {name} exited with status {proc.returncode} at "
                           f"t = {sim_t:.3f} s; the bridge brakes it and the run goes on",
                           file=sys.stderr)
+            rejoin.step(sim_t, children, dead)
             executor.spin_once(timeout_sec=0.05)
             if opts.probe is not None:
                 opts.probe(monitor)
@@ -427,6 +537,11 @@ def run_graph(opts: RunOptions) -> RunResult:
         brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)
         faults = fault_log.merge(brakes)
         loop["faults"] = len(faults)
+        if opts.rejoin:
+            loop["rejoin"] = {j: {"restarted_t": rejoin.restarted_at.get(j, math.nan),
+                                  "enabled_t": rejoin.enabled_at.get(j, math.nan),
+                                  "enable_refused": rejoin.refused.get(j, 0)}
+                              for j in opts.rejoin}
         monitor.set_loop(loop)
         return RunResult(record=record, loop=loop, status=status,
                          bag_path=opts.bag_path, faults=faults)
@@ -457,6 +572,19 @@ def run_graph(opts: RunOptions) -> RunResult:
             import shutil
 
             shutil.rmtree(key_dir, ignore_errors=True)
+
+
+def _start_rejoin(opts: RunOptions, name: str, logs: list[Any]) -> subprocess.Popen[bytes]:
+    """Start joint ``name``'s module again, with ``--rejoin`` (log ``<name>.rejoin.log``)."""
+    args = _module_args(opts, name)
+    k = args.index("--ros-args")
+    out: Any = subprocess.DEVNULL
+    if opts.log_dir is not None:
+        out = open(opts.log_dir / f"{name}.rejoin.log", "wb")
+        logs.append(out)
+    return subprocess.Popen([*_prefix(opts, name), sys.executable, "-m",
+                             "hdforce.nodes.joint_module_main", *args[:k], "--rejoin", *args[k:]],
+                            env=child_env(), stdout=out, stderr=subprocess.STDOUT)
 
 
 def _check_children(children: list[tuple[str, subprocess.Popen[bytes]]], when: str,
