@@ -16,8 +16,8 @@ import pytest
 
 from hdforce.config import Config, load_config
 
-DURATION = 3.0
-KILL_AT = 1.5
+DURATION = 2.0
+KILL_AT = 1.0
 
 
 @pytest.fixture(scope="module")

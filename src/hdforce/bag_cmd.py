@@ -243,6 +243,7 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
     from hdforce.evaluation import compute_metrics, plot_run
     from hdforce.nodes.run_monitor import (
         KEY_BASELINE_PATH,
+        KEY_CALIBRATION_PATH,
         KEY_CONFIG_PATH,
         KEY_CONFIG_YAML,
         KEY_DURATION,
@@ -297,11 +298,13 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
                     "missed_commands": missed, "bridge_counters": status}
         duration = float(cd[KEY_DURATION]) if KEY_DURATION in cd else float(record.time[-1])
         baseline = cd.get(KEY_BASELINE_PATH)
+        calibration = cd.get(KEY_CALIBRATION_PATH)
     t1 = float(record.time[-1])
     win = window if window is not None else (min(5.0, t1), t1)
     metrics = compute_metrics(config, record, win, loop)
     metrics["duration_s"] = duration
     metrics["baseline_file"] = baseline
+    metrics["calibration_file"] = calibration
     metrics["bag"] = str(bag_path)
     out.mkdir(parents=True, exist_ok=True)
     metrics["figures"] = [str(p) for p in plot_run(config, record, out)]

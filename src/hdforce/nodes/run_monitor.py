@@ -43,6 +43,7 @@ KEY_MODE = "hdforce.mode"
 KEY_FREE_SPACE = "hdforce.free_space"
 KEY_IN_PROCESS = "hdforce.in_process"
 KEY_LOOP = "hdforce.loop_json"
+KEY_CALIBRATION_PATH = "hdforce.calibration_path"
 
 
 def run_topics(names: Sequence[str]) -> list[tuple[str, str]]:
@@ -73,6 +74,7 @@ def run_custom_data(opts: Any) -> dict[str, str]:
         import yaml
 
         data[KEY_CONFIG_YAML] = yaml.safe_dump(config.raw, sort_keys=False)
+        data[KEY_CALIBRATION_PATH] = str(opts.calibration_file)
     else:
         try:
             data[KEY_CONFIG_YAML] = Path(config.path).read_text()
