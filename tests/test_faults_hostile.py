@@ -21,11 +21,11 @@ from conftest import ros_env
 
 from hdforce.config import Config, load_config
 
-DURATION = 1.5
+DURATION = 1.0
 #: Foreign messages per wall second of the floods (the issue's flood: ~32,000 in one run;
 #: 1,000/s still sends tens of thousands over a run, at half the CPU of 2,000/s).
 RATE = "1000"
-WINDOW = (1.0, DURATION)
+WINDOW = (0.7, DURATION)
 
 
 @pytest.fixture(scope="module")

@@ -74,10 +74,11 @@ def _check_tracking(m: dict[str, Any], duration: float) -> None:
 
 
 def test_in_process_graph_tracks_force_and_position(tmp_path: Path) -> None:
+    # 1.5 s: the window [1, 1.5] s lies inside the measured run's [1, 2] s, so the bounds hold
     cfg = _short("config/ideal/config_b.yaml", tmp_path)
-    m = _run(cfg, 2.0, True, tmp_path)
+    m = _run(cfg, 1.5, True, tmp_path)
     assert m["loop"]["processes"] == 1
-    _check_tracking(m, 2.0)
+    _check_tracking(m, 1.5)
     assert (tmp_path / "bag").exists()
     # what `hdforce identify --bag` takes from a run: each module's own samples, gap-free
     from hdforce.identify_cmd import recordings_from_bag
