@@ -305,3 +305,18 @@ def test_run_refuses_a_bad_calibration_before_starting(tmp_path: Path) -> None:
                         "1", "--out", str(tmp_path / "out"), "--quiet")
     assert code == 2 and err.count("\n") == 0
     assert "cal.yaml" in err and "C_f" in err
+
+
+def test_brake_times_from_a_runs_fault_record() -> None:
+    import json
+
+    from hdforce.identify_cmd import brake_times
+
+    faults = [{"joint": "joint1", "t": 7.503, "why": "no command"},
+              {"joint": "joint1", "t": 9.0, "why": "again"},
+              {"joint": "joint2", "t": 8.0, "why": "no command"}]
+    loop = {"bridge_counters": {"faults": json.dumps(faults)}}
+    assert brake_times({"hdforce.loop_json": json.dumps(loop)}) == {"joint1": 7.503,
+                                                                    "joint2": 8.0}
+    assert brake_times({}) == {}
+    assert brake_times({"hdforce.loop_json": "not json"}) == {}

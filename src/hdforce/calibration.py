@@ -31,7 +31,7 @@ from typing import Any
 
 import yaml
 
-from hdforce.config import Config, ConfigError
+from hdforce.config import Config, ConfigError, read_yaml
 from hdforce.identification import DriveFit
 
 #: Format version of the file.
@@ -96,7 +96,7 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigError(file, "", f"cannot read: {exc.strerror}") from None
     try:
-        doc = yaml.safe_load(text)
+        doc = read_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else "?"

@@ -26,6 +26,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+from numpy.typing import NDArray
+
 from hdforce.config import HarmonicDriveParams
 
 #: Flexspline torque (times C_f) beyond which the simulator's spring continues linearly.
@@ -155,3 +158,14 @@ class Compliance:
             return self.torque_from_deflection(delta)
         k_end = self.stiffness(tau_lim)
         return math.copysign(tau_lim + k_end * (abs(delta) - d_lim), delta)
+
+
+def deflection_array(tau: NDArray[np.float64], K_fo: float, C_f: float, K_go: float,
+                     C_g: float, gear_ratio: float) -> NDArray[np.float64]:
+    """Eq. 13 (:meth:`Compliance.deflection`) over an array of torques ``tau`` (N·m), with the
+    parameters as plain floats (a fit varies them); the link-side deflection (rad)."""
+    flex = np.arctan(C_f * tau) / (C_f * K_fo)
+    wave = np.sign(tau) * (1.0 - np.exp(-C_g * np.abs(tau) / gear_ratio)) / (
+        C_g * K_go * gear_ratio)
+    out: NDArray[np.float64] = flex + wave
+    return out

@@ -57,6 +57,7 @@ from scipy.signal import savgol_filter
 
 from hdforce.config import ModuleParams
 from hdforce.errors import HdforceError
+from hdforce.harmonic_drive import deflection_array
 
 FloatArray = NDArray[np.float64]
 
@@ -237,15 +238,6 @@ class DriveFit:
 # The model pieces (vectorized)
 
 
-def paper_deflection(tau: FloatArray, K_fo: float, C_f: float, K_go: float, C_g: float,
-                     N: float) -> FloatArray:
-    """Eq. 13 (project signs): link-side deflection (rad) carrying ``tau`` (N·m)."""
-    flex = np.arctan(C_f * tau) / (C_f * K_fo)
-    wave = np.sign(tau) * (1.0 - np.exp(-C_g * np.abs(tau) / N)) / (C_g * K_go * N)
-    out: FloatArray = flex + wave
-    return out
-
-
 def dahl_response(delta: FloatArray, torque: float, stiffness: float,
                   z0: float = 0.0) -> FloatArray:
     """The Dahl element's torque (N·m) along a deflection path ``delta`` (rad), exactly.
@@ -423,7 +415,7 @@ class _Model:
         tau_s = tau - z
         if "damping" in p:
             tau_s = tau_s - p["damping"] * (self.sig.delta_rate + self._dke_rate(p))
-        r: FloatArray = (delta - paper_deflection(tau_s, p["K_fo"], p["C_f"], p["K_go"],
+        r: FloatArray = (delta - deflection_array(tau_s, p["K_fo"], p["C_f"], p["K_go"],
                                                   p["C_g"], self.N)) * self.k_ref
         return r
 
@@ -660,7 +652,7 @@ def fit_curves(rec: ModuleRecording | Sequence[ModuleRecording], module: ModuleP
     spring = np.array([law.torque_from_deflection(float(d)) if abs(d) < law.max_deflection()
                        else math.nan for d in delta])
     ke_fit = delta - sig.delta_meas
-    ke_meas = paper_deflection(tau - z - damping, p["K_fo"], p["C_f"], p["K_go"], p["C_g"],
+    ke_meas = deflection_array(tau - z - damping, p["K_fo"], p["C_f"], p["K_go"], p["C_g"],
                                module.gear_ratio) - sig.delta_meas
     return FitCurves(deflection=delta, torque_measured=tau, torque_fitted=spring + z + damping,
                      wave_generator_angle=np.mod(sig.theta, 2.0 * math.pi),

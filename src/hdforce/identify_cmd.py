@@ -69,13 +69,15 @@ def brake_times(bag_custom_data: dict[str, str]) -> dict[str, float]:
     """Per joint, the simulation time (s) of its first brake in a recorded run (none: absent)."""
     import json
 
+    from hdforce.nodes.graph import parse_brakes
+    from hdforce.nodes.run_monitor import KEY_LOOP
+
     try:
-        loop = json.loads(bag_custom_data.get("hdforce.loop_json", "{}"))
-        faults = json.loads(loop.get("bridge_counters", {}).get("faults", "[]"))
+        counters = json.loads(bag_custom_data.get(KEY_LOOP, "{}")).get("bridge_counters", {})
     except (ValueError, AttributeError):
         return {}
     out: dict[str, float] = {}
-    for f in faults if isinstance(faults, list) else []:
+    for f in parse_brakes(counters if isinstance(counters, dict) else {}):
         try:
             j, t = str(f["joint"]), float(f["t"])
         except (KeyError, TypeError, ValueError):
@@ -99,6 +101,7 @@ def recordings_from_bag(bag_path: Path, config: Config
         effort_command_topic,
         link_encoder_topic,
         motor_encoder_topic,
+        stamp_ns,
     )
 
     bag = BagReader(bag_path)
@@ -121,7 +124,7 @@ def recordings_from_bag(bag_path: Path, config: Config
             except Exception:
                 raise BagError(f"{bag_path}: {topic}: a message does not deserialize as "
                                f"sensor_msgs/msg/JointState") from None
-            ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            ns = stamp_ns(msg)
             kind = kinds[topic]
             values = msg.effort if kind == "cmd" else msg.position
             if len(values) != 1:
