@@ -7,6 +7,7 @@ encoder topics.
 
 from __future__ import annotations
 
+import copy
 import math
 import uuid
 from pathlib import Path
@@ -208,3 +209,61 @@ def test_console_script_reads_a_params_file(tmp_path: Path) -> None:
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert lines == [lines[0]] and "unknown joint 'joint9'" in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_rejoin_follows_the_brake_by_stamp(ros_context: Any, baseline_file: Path) -> None:
+    """A lagging module may get the release (stamped r) before its sample r: sample r is
+    still answered held (the bridge applies that answer at the release), and the law runs
+    from r + 1 on, continuing from the state that answered r."""
+    from conftest import make_executor, spin_until
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    from hdforce import ros_common as common
+    from hdforce.control_law import ModuleSample
+    from hdforce.nodes.joint_module import JointModuleNode
+
+    node = JointModuleNode("joint1", CONFIG, baseline_file=str(baseline_file),
+                           node_name=f"joint1_module_{uuid.uuid4().hex[:8]}",
+                           context=ros_context,
+                           parameter_overrides=[Parameter("rejoin", value=True)])
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    node.trigger_activate()
+    bridge = FakeBridge(ros_context, "joint1")
+    brake = bridge.node.create_publisher(JointState, common.brake_topic("joint1"),
+                                         common.LATCHED_QOS)
+    ex = make_executor(ros_context, [node, bridge.node])
+    try:
+        assert spin_until(ex, lambda: bridge.motor.get_subscription_count() > 0
+                          and brake.get_subscription_count() > 0
+                          and bridge.node.count_publishers("/joint1/effort_command") > 0, 10.0)
+        from hdforce.reference import TaskReference
+
+        ms = 1_000_000
+        link = float(TaskReference(load_config(CONFIG)).at(0.003).q_d[0])   # on the task
+        motor = N * (link + 0.002)      # a loaded spring: the holding torque is not 0
+        for k in range(3):              # braked: every sample answered held
+            bridge.send(k * ms, motor, link)
+            assert spin_until(ex, lambda k=k: len(bridge.commands) > k, 5.0)
+        assert node.held_samples == 3
+        hold = bridge.commands[-1][1]
+        assert abs(hold) > 0.01
+        # the release of sample 3 overtakes sample 3
+        brake.publish(common.joint_state(3 * ms, ["joint1"], position=[0.0]))
+        assert spin_until(ex, lambda: not node._hold, 5.0)
+        bridge.send(3 * ms, motor, link)
+        assert spin_until(ex, lambda: len(bridge.commands) > 3, 5.0)
+        assert node.held_samples == 4 and bridge.commands[3] == (3 * ms, hold)
+        # the law's next step continues from the state that answered sample 3
+        law_at_3 = copy.deepcopy(node.law)
+        bridge.send(4 * ms, motor, link)
+        assert spin_until(ex, lambda: len(bridge.commands) > 4, 5.0)
+        assert node.held_samples == 4            # the law ran on sample 4
+        expected = law_at_3.update(ModuleSample(stamp=0.004, motor_angle=motor,
+                                                motor_velocity=0.0, link_angle=link,
+                                                link_velocity=0.0), 0.001)
+        assert bridge.commands[4] == (4 * ms, expected.motor_torque)
+    finally:
+        node.destroy_node()
+        bridge.node.destroy_node()

@@ -33,8 +33,10 @@ the bridge) and starts held, on whatever stamp the running graph is at. While th
 the module braked its commands are ignored, so the node does not run its law (that would wind
 up its integrators against a held rotor): it answers each sample with
 :meth:`~hdforce.control_law.JointModuleLaw.resync` (every state restarted on the sample, the
-command the holding torque τ̂/N). From the sample at which the brake is released
-(``/<joint>/enable`` at the bridge) the law runs on from there: bumpless. A module started
+command the holding torque τ̂/N). The brake state is followed by its stamp, not by when it
+arrives: the sample r at which the brake is released (``/<joint>/enable`` at the bridge) is
+answered held too, whether the release message comes before or after it, since the bridge
+applies that answer at the release; the law runs on from sample r + 1: bumpless. A module started
 without ``rejoin`` does not subscribe to its brake state (its law runs on every sample, so a
 recorded run re-drives bit for bit even with a brake); enabling such a module after a brake
 releases a wound-up law: restart it with ``--rejoin`` instead.
@@ -408,7 +410,10 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             return
         assert self.law is not None
         try:
-            if self._hold or ns < self._release_ns:
+            # by stamp, not by arrival: the brake state may overtake a lagging module's
+            # queued samples. The bridge applies the answer to the release sample r itself,
+            # so sample r is answered held too and the law runs from r + 1 on.
+            if self._hold or ns <= self._release_ns:
                 self.held_samples += 1
                 cmd = self.law.resync(sample, self._period)
             else:
