@@ -8,6 +8,7 @@ module keeps answering every sample, and the run's faults list names the death a
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +61,8 @@ def test_sigkill_of_a_module_is_a_fault_and_the_run_goes_on(tmp_path: Path) -> N
     gains, baseline = prepare(cfg, tmp_path)
     result = run_graph(RunOptions(config=cfg, duration=DURATION, gains_file=gains,
                                   baseline_file=baseline, progress=False,
-                                  log_dir=tmp_path / "logs", kill_at={"joint2": KILL_AT}))
+                                  log_dir=tmp_path / "logs", kill_at={"joint2": KILL_AT},
+                                  bag_path=tmp_path / "bag"))
     m = compute_metrics(cfg, result.record, (0.5, DURATION), result.loop, result.faults)
     # the run reached its end
     assert result.record.time[-1] == pytest.approx(DURATION, abs=1e-9)
@@ -72,6 +74,11 @@ def test_sigkill_of_a_module_is_a_fault_and_the_run_goes_on(tmp_path: Path) -> N
     assert "status -9" in f["what"] and "injected" in f["what"]
     assert KILL_AT <= f["t"] < KILL_AT + 0.1, f
     assert "brake engaged by the bridge" in f["response"], f
+    # the report of the run's bag lists the same fault
+    from hdforce.bag_cmd import report_from_bag
+
+    rep = report_from_bag(tmp_path / "bag", tmp_path / "report", window=(0.5, DURATION))
+    assert rep["faults"] == json.loads(json.dumps(faults, default=str))
     # joint1 answered (telemetry) every sample to the end; joint2 nothing after its death
     t = result.record.time
     tele1 = np.isfinite(result.record.tau_hat[:, 0])

@@ -133,21 +133,27 @@ def test_kill_brake_rejoin_enable_recovers(tmp_path: Path,
     brake_t = float(fault["response"].split("at t = ")[1].split(" s")[0])
     braked = (t > brake_t + 0.002) & (t < t_en - 0.002)
     assert braked.any() and (result.record.motor_torque[braked, 1] == 0.0).all()
-    # bumpless: the first torque applied after the release is the holding torque τ/N
+    # bumpless: the first torque applied after the release is the holding torque τ/N at the
+    # release sample. A run's record holds at t_k the torque applied over the control period
+    # that ends at t_k, i.e. the answer to sample k - 1: that answer is the release sample's.
     k = int(np.argmax((t >= t_en - 0.0015) & (result.record.motor_torque[:, 1] != 0.0)))
-    hold = result.record.joint_torque[k, 1] / cfg.nominal.module("joint2").gear_ratio
+    assert t[k - 1] == pytest.approx(t_en, abs=1e-9), (t[k - 1], t_en)
+    hold = result.record.joint_torque[k - 1, 1] / cfg.nominal.module("joint2").gear_ratio
     first = result.record.motor_torque[k, 1]
+    then = result.record.motor_torque[k + 1:k + 3, 1]
     after = t >= t[k]
     peak = float(np.abs(ef[after]).max())
     out = np.nonzero(after & (np.abs(ef) > band))[0]
     back = float(t[out[-1] + 1] - t[k]) if out.size and out[-1] + 1 < t.size else math.nan
     print(f"rejoin: killed {KILL} s, braked {brake_t:.3f} s, restarted {rj['restarted_t']} s, "
           f"enabled {t_en} s (refused {rj['enable_refused']}x); first command {first:.4g} N·m "
-          f"vs holding torque {hold:.4g} N·m; force error before the release "
+          f"vs holding torque {hold:.4g} N·m, then "
+          + ", ".join(f"{x:.4g}" for x in then) + " N·m; force error before the release "
           f"{abs(ef[k - 1]):.4g} N, peak after {peak:.4g} N, back within the clean band "
           f"{band:.4g} N after {back:.3g} s; position error at the end "
           + ", ".join(f"{j} {abs(e) * 1e3:.3g} mrad" for j, e in zip(
               cfg.joint_names, (result.record.link_angle[-1] -
                                 reference_series(cfg, t[-1:])[0][0]), strict=True)))
-    assert first == pytest.approx(hold, rel=0.05)
+    # the ideal plant's encoders are exact, so τ̂ = τ: the hand-over is exact
+    assert first == pytest.approx(hold, rel=1e-3)
     assert np.isfinite(back) and back < DURATION - t[k] - 0.2   # and stays in the band

@@ -241,12 +241,14 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
     from hdforce.bag import BagReader
     from hdforce.config import load_config, parse_config, read_yaml
     from hdforce.evaluation import compute_metrics, plot_run
+    from hdforce.nodes.graph import FaultLog, parse_brakes
     from hdforce.nodes.run_monitor import (
         KEY_BASELINE_PATH,
         KEY_CALIBRATION_PATH,
         KEY_CONFIG_PATH,
         KEY_CONFIG_YAML,
         KEY_DURATION,
+        KEY_FAULTS,
         KEY_LOOP,
         KEY_MODE,
         RunStreams,
@@ -296,12 +298,16 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
                     "cycles": int(record.time.size),
                     "real_time_factor": sim_span / span if span and span > 0 else math.nan,
                     "missed_commands": missed, "bridge_counters": status}
+        # the run's faults as `run` listed them; a bag cut short has only the bridge's brakes
+        # (recorded on /sim/status)
+        faults = json.loads(cd[KEY_FAULTS]) if KEY_FAULTS in cd else \
+            FaultLog().merge(parse_brakes(dict(streams.status)))
         duration = float(cd[KEY_DURATION]) if KEY_DURATION in cd else float(record.time[-1])
         baseline = cd.get(KEY_BASELINE_PATH)
         calibration = cd.get(KEY_CALIBRATION_PATH)
     t1 = float(record.time[-1])
     win = window if window is not None else (min(5.0, t1), t1)
-    metrics = compute_metrics(config, record, win, loop)
+    metrics = compute_metrics(config, record, win, loop, faults)
     metrics["duration_s"] = duration
     metrics["baseline_file"] = baseline
     metrics["calibration_file"] = calibration

@@ -543,6 +543,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
                                   "enable_refused": rejoin.refused.get(j, 0)}
                               for j in opts.rejoin}
         monitor.set_loop(loop)
+        monitor.set_faults(faults)
         return RunResult(record=record, loop=loop, status=status,
                          bag_path=opts.bag_path, faults=faults)
     finally:

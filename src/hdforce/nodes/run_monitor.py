@@ -44,6 +44,7 @@ KEY_FREE_SPACE = "hdforce.free_space"
 KEY_IN_PROCESS = "hdforce.in_process"
 KEY_LOOP = "hdforce.loop_json"
 KEY_CALIBRATION_PATH = "hdforce.calibration_path"
+KEY_FAULTS = "hdforce.faults_json"
 
 
 def run_topics(names: Sequence[str]) -> list[tuple[str, str]]:
@@ -242,6 +243,10 @@ class RunMonitor(Recorder):
     def set_loop(self, loop: dict[str, Any]) -> None:
         """Store the run's loop figures in the bag (``hdforce report`` reads them back)."""
         self.set_custom_data(KEY_LOOP, json.dumps(loop, default=str))
+
+    def set_faults(self, faults: Sequence[dict[str, Any]]) -> None:
+        """Store the run's faults in the bag (``hdforce report`` lists them as ``run`` did)."""
+        self.set_custom_data(KEY_FAULTS, json.dumps(list(faults), default=str))
 
     def record(self) -> RunRecord:
         """The collected streams aligned on the ground-truth stamps."""
