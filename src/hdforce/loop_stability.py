@@ -1,0 +1,955 @@
+"""Stability of the sampled loop that one joint module runs (issue 10, item 5), numpy/scipy.
+
+What is linearized
+------------------
+One module ``i`` of a configuration, about an operating point of its task, in discrete time at
+the control period ``T`` (``simulation.control_period``):
+
+plant (continuous, then zero-order hold over ``T``)
+    the link on its own axis and the rotor behind the harmonic drive, state
+    ``x = [q, q̇, θ_m, θ̇_m]`` (rad, rad/s, motor rad, motor rad/s; perturbations)::
+
+        M_ii q̈  = K_s δ + c_t δ̇ - k_q q - c_q q̇              (eq. 17, row i, linearized)
+        J_m θ̈_m = τ_m - (K_s δ + c_t δ̇) / N - b_m θ̇_m       (rotor, motor side)
+        δ = θ_m / N - q                                       (eq. 5)
+
+    ``M_ii`` is the diagonal element of the chain's mass matrix at the operating angles (the
+    module's own link and everything outboard of it, about its axis), ``k_q = ∂(M_ii q̈_0 +
+    bias_i)/∂q_i`` and ``c_q = ∂(bias_i + F_i)/∂q̇_i`` (gravity, Coriolis and friction
+    gradients, the other modules at their references), ``K_s = dτ/dδ`` the local slope of
+    eq. 13 at the operating transmitted torque τ_0 (:meth:`hdforce.harmonic_drive.Compliance.
+    stiffness`: it varies along the task), ``c_t`` the drive's structural damping, ``b_m`` the
+    rotor's viscous friction plus the slope of its Coulomb term. These come from the *nominal*
+    parameters by default (``source="nominal"``): the loop the controllers were designed for,
+    the model they are told, and the one in which the torque estimate is exact; the nominal
+    drive has no damping (``c_t = 0``: the controllers are told none). ``source="plant"``
+    uses the configuration's true parameters instead (softer flexspline, heavier links, drive
+    damping and internal friction; hysteresis and kinematic error left out), a robustness
+    check of the same law against the plant it actually drives.
+    The constraint torque τ_c is an exogenous input (``link="free"``): the module's decentralized
+    view, in which everything the other modules and the surface do is a disturbance.
+    ``link="locked"`` is the other limit, a link that a stiff constraint holds still (the other
+    modules at their references): ``q ≡ q_0``, the plant is the rotor on the spring alone.
+timing
+    lockstep (``sim_bridge/hdforce_sim/bridge_node.py``, :mod:`hdforce.closed_loop`): the
+    command computed from sample k is applied from t_k to t_k+1 (zero-order hold, no further
+    delay), so ``x_k+1 = A_p x_k + B_p u_k`` with ``u_k`` a function of ``y_k``. The delay
+    margin counts how many *extra* whole samples of command delay the loop tolerates (the
+    real-time mode applies the latest command held, which can be one sample older).
+law
+    :meth:`hdforce.control_law.JointModuleLaw.update` itself, linearized by central finite
+    differences on deep copies: its state ``s = [x_c (n_c), ∫e, z_τ, x̂_link, v̂_link,
+    x̂_motor, v̂_motor, τ_m,prev]`` (the LMI controller of eqs. 45/57-60 from
+    :func:`hdforce.controller_gains.gains_for`, the position integral, the force integral,
+    both velocity observers of :mod:`hdforce.velocity_observer`, the previous command that
+    eq. 14 uses in ``command`` mode) and its inputs ``y = [θ_m, q]`` (plus ``[θ̇_m, q̇]`` when
+    the encoders publish velocities: the ideal configurations), giving
+    ``s_k+1 = A_L s_k + B_L y_k``, ``u_k = C_L s_k + D_L y_k`` with the nominal model, the
+    estimate of eq. 14, the feedforwards, the inner transmission loop (torque_gain, damping)
+    and the friction compensation all inside.
+
+Held fixed: the RBF weights and ω̂ (frozen at their reset values, zero: the adaptation is
+slow against the loop and is not part of the linear loop), time (each point is a frozen-time
+LTI loop: the task moves at 1 rad/s, the loop's modes are 1-100 Hz), the saturation (checked
+inactive at each point: an error otherwise), a calibrated hysteresis element's state (none
+in the shipped configurations).
+
+Hidden mode. The position integral ∫e and the force integral z_τ drive one actuator: at rest
+(plant at the operating point, ``e = e_τ = 0``) any split of the command between the two
+integrals is an equilibrium, so the closed loop has an eigenvalue at exactly z = 1 whose
+eigenvector has no plant component and no command. It is a redundancy of the law's state
+that neither the plant nor the command ever sees; it is reported (``hidden``) and left out
+of the spectral radius, which is taken over the modes visible in the plant state or the
+command (test: the eigenvector's plant and command part, in the finite-difference scales).
+
+Figures: spectral radius (max over the points), the dominant mode (the visible eigenvalue
+of largest modulus) and the least-damped oscillatory mode (frequency = damped frequency
+``|Im s| / 2π`` with ``s = ln(z) / T``, damping ratio ``-Re s / |s|``), the gain margins (the
+largest and the smallest scalar factor α on the command, ``u_applied = α u``, with spectral
+radius < 1 on [1, α] or [α, 1], by bisection) and the delay margin (the largest number of
+extra one-sample delays on the command with spectral radius < 1).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from hdforce.baseline import FreeSpaceBaseline
+from hdforce.config import Config, ModuleParams, RobotParams
+from hdforce.constraints import make_constraint
+from hdforce.control_law import JointModuleLaw, ModuleSample
+from hdforce.dynamics import ChainDynamics
+from hdforce.gains import Gains
+from hdforce.harmonic_drive import Compliance
+from hdforce.reference import ReferencePoint, TaskReference
+
+FloatArray = NDArray[np.float64]
+Source = Literal["nominal", "plant"]
+LinkModel = Literal["free", "locked"]
+
+#: Relative size of the plant + command part of an eigenvector below which a mode is hidden.
+HIDDEN_TOLERANCE = 1e-6
+#: Largest gain factor searched (each way) and largest extra delay counted.
+GAIN_SEARCH_MAX = 1.0e3
+DELAY_SEARCH_MAX = 200
+#: Finite-difference steps of the law's state [x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev]
+#: (the controller-state step is used for every x_c entry) and of its inputs.
+_STATE_STEPS = (1e-7, 1e-8, 1e-6, 1e-7, 1e-6, 1e-5, 1e-4, 1e-6)
+_INPUT_STEPS = (1e-5, 1e-7, 1e-4, 1e-6)          # θ_m, q, θ̇_m, q̇
+_PLANT_SCALES = (1e-7, 1e-6, 1e-5, 1e-4)         # q, q̇, θ_m, θ̇_m
+_COMMAND_SCALE = 1e-6
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """A discrete-time LTI system ``x_k+1 = A x_k + B u_k``, ``y_k = C x_k + D u_k``.
+
+    Attributes
+    ----------
+    A : ndarray, shape (n, n)
+    B : ndarray, shape (n, m)
+    C : ndarray, shape (p, n)
+    D : ndarray, shape (p, m)
+    dt : float
+        Sample period (s).
+    """
+
+    A: FloatArray
+    B: FloatArray
+    C: FloatArray
+    D: FloatArray
+    dt: float
+
+
+@dataclass(frozen=True)
+class ModulePlant:
+    """Linear parameters of one module's plant at an operating point (see the module doc).
+
+    Attributes
+    ----------
+    inertia : float
+        M_ii, the link-side inertia about the module's axis (kg·m²).
+    link_stiffness : float
+        k_q = ∂(M_ii q̈_0 + bias_i)/∂q_i (N·m/rad).
+    link_damping : float
+        c_q = ∂(bias_i + F_i)/∂q̇_i (N·m·s/rad).
+    rotor_inertia : float
+        J_m (kg·m², motor side).
+    rotor_damping : float
+        b_m, viscous plus the Coulomb slope (N·m·s/rad, motor side).
+    drive_stiffness : float
+        K_s = dτ/dδ at the operating torque, eq. 13 (N·m/rad, link side).
+    drive_damping : float
+        c_t on the deflection rate (N·m·s/rad, link side).
+    gear_ratio : float
+        N.
+    """
+
+    inertia: float
+    link_stiffness: float
+    link_damping: float
+    rotor_inertia: float
+    rotor_damping: float
+    drive_stiffness: float
+    drive_damping: float
+    gear_ratio: float
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    """One point of the task at which the loop is linearized.
+
+    Attributes
+    ----------
+    t : float
+        Task time (s).
+    q, qdot, qddot : float
+        The module's reference angle (rad), velocity (rad/s), acceleration (rad/s²).
+    tau : float
+        Transmitted torque τ_0 = M_ii q̈ + bias_i + F_i - τ_d (N·m, link side).
+    tau_d : float
+        Desired constraint torque J_Φ,i f_d (N·m); 0 without force control.
+    deflection : float
+        δ_0 of eq. 13 at τ_0 (rad).
+    plant : ModulePlant
+        The linear plant parameters there.
+    """
+
+    t: float
+    q: float
+    qdot: float
+    qddot: float
+    tau: float
+    tau_d: float
+    deflection: float
+    plant: ModulePlant
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One eigenvalue of the closed loop.
+
+    Attributes
+    ----------
+    z : complex
+        Discrete eigenvalue.
+    magnitude : float
+        |z|.
+    frequency_hz : float
+        Damped frequency |Im s| / 2π with s = ln(z)/T (Hz); 0 for a positive real z.
+    damping : float
+        Damping ratio -Re s / |s| (1 for a positive real z, negative when growing).
+    """
+
+    z: complex
+    magnitude: float
+    frequency_hz: float
+    damping: float
+
+    @staticmethod
+    def of(z: complex, dt: float) -> Mode:
+        """The mode of eigenvalue ``z`` at sample period ``dt`` (s)."""
+        mag = abs(z)
+        if mag == 0.0:
+            return Mode(z=complex(z), magnitude=0.0, frequency_hz=math.inf, damping=1.0)
+        s = complex(math.log(mag), math.atan2(z.imag, z.real)) / dt
+        w = abs(s)
+        zeta = -s.real / w if w > 0.0 else 1.0
+        return Mode(z=complex(z), magnitude=mag, frequency_hz=abs(s.imag) / (2.0 * math.pi),
+                    damping=zeta)
+
+
+@dataclass(frozen=True)
+class PointStability:
+    """The loop at one operating point.
+
+    Attributes
+    ----------
+    point : OperatingPoint
+    spectral_radius : float
+        Largest |z| of the visible modes.
+    dominant : Mode
+        The visible mode of largest |z|.
+    least_damped : Mode or None
+        The visible oscillatory mode of smallest damping ratio (None when all are real).
+    hidden : tuple of complex
+        Eigenvalues of the hidden modes (no plant, no command part).
+    gain_margin_db : float
+        20 log10 of the largest α >= 1 with spectral radius < 1 on [1, α] (inf: none found
+        up to GAIN_SEARCH_MAX; nan when the loop is unstable at α = 1).
+    gain_margin_low_db : float
+        20 log10 of the smallest α <= 1 likewise (-inf: stable down to 1/GAIN_SEARCH_MAX).
+    delay_margin : int
+        Largest number of extra one-sample command delays with spectral radius < 1 for every
+        delay up to it (-1 when unstable without; DELAY_SEARCH_MAX when none was found).
+    """
+
+    point: OperatingPoint
+    spectral_radius: float
+    dominant: Mode
+    least_damped: Mode | None
+    hidden: tuple[complex, ...]
+    gain_margin_db: float
+    gain_margin_low_db: float
+    delay_margin: int
+
+
+@dataclass(frozen=True)
+class ModuleStability:
+    """The loop of one module over the task's points (worst case over the points).
+
+    Attributes
+    ----------
+    joint : str
+    source : {"nominal", "plant"}
+    link : {"free", "locked"}
+    points : tuple of PointStability
+    """
+
+    joint: str
+    source: Source
+    link: LinkModel
+    points: tuple[PointStability, ...] = field(repr=False)
+
+    @property
+    def worst(self) -> PointStability:
+        """The point of largest spectral radius."""
+        return max(self.points, key=lambda p: p.spectral_radius)
+
+    @property
+    def spectral_radius(self) -> float:
+        """Max over the points."""
+        return self.worst.spectral_radius
+
+    @property
+    def gain_margin_db(self) -> float:
+        """Min over the points (dB)."""
+        return min(p.gain_margin_db for p in self.points)
+
+    @property
+    def gain_margin_low_db(self) -> float:
+        """Max over the points (dB): the largest of the lower limits."""
+        return max(p.gain_margin_low_db for p in self.points)
+
+    @property
+    def delay_margin(self) -> int:
+        """Min over the points (samples)."""
+        return min(p.delay_margin for p in self.points)
+
+    @property
+    def least_damped(self) -> Mode | None:
+        """The least-damped oscillatory mode over the points."""
+        modes = [p.least_damped for p in self.points if p.least_damped is not None]
+        return min(modes, key=lambda m: m.damping) if modes else None
+
+    def summary(self) -> str:
+        """The ``loop: ...`` line of ``hdforce gains``."""
+        d = self.worst.dominant
+        text = (f"loop: spectral radius {self.spectral_radius:.6f}, gain margin "
+                f"{_db(self.gain_margin_db)} dB (lower {_db(self.gain_margin_low_db)} dB), "
+                f"delay margin {_samples(self.delay_margin)} samples; dominant mode "
+                f"{d.frequency_hz:.3g} Hz, damping {d.damping:.3g}")
+        ld = self.least_damped
+        if ld is not None:
+            text += f"; least damped {ld.frequency_hz:.3g} Hz, damping {ld.damping:.3g}"
+        return text
+
+    def to_dict(self) -> dict[str, Any]:
+        """The YAML-ready figures of this check."""
+        d = self.worst.dominant
+        ld = self.least_damped
+        out: dict[str, Any] = {
+            "model": f"{self.source} parameters, {self.link} link",
+            "times_s": [round(p.point.t, 6) for p in self.points],
+            "spectral_radius": float(self.spectral_radius),
+            "spectral_radius_per_point": [float(p.spectral_radius) for p in self.points],
+            "dominant_mode": {"frequency_hz": float(d.frequency_hz),
+                              "damping": float(d.damping), "magnitude": float(d.magnitude)},
+            "gain_margin_db": _finite_or_str(self.gain_margin_db),
+            "gain_margin_low_db": _finite_or_str(self.gain_margin_low_db),
+            "delay_margin_samples": int(self.delay_margin),
+            "hidden_modes": [float(abs(z)) for z in self.worst.hidden],
+        }
+        if ld is not None:
+            out["least_damped_mode"] = {"frequency_hz": float(ld.frequency_hz),
+                                        "damping": float(ld.damping)}
+        return out
+
+
+def _finite_or_str(x: float) -> float | str:
+    """YAML has no portable inf/nan for every reader: those are written as strings."""
+    return float(x) if math.isfinite(x) else _db(x)
+
+
+def _db(x: float) -> str:
+    if math.isnan(x):
+        return "nan"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return f"{x:.2f}"
+
+
+def _samples(d: int) -> str:
+    return f">= {d}" if d >= DELAY_SEARCH_MAX else str(d)
+
+
+# ----------------------------------------------------------------------------------------
+# Operating points and the plant
+
+
+def task_times(config: Config, count: int = 8) -> list[float]:
+    """``count`` times (s) spread over one period of the task after the smooth start.
+
+    The period is 2π/ω of the slowest sinusoid among the references and the force (1 s of
+    task when nothing is periodic).
+    """
+    omegas = [s.omega for s in config.task.references.values()
+              if s.type == "sinusoid" and s.omega > 0.0]
+    f = config.task.force
+    if f.type == "sinusoid" and f.omega > 0.0:
+        omegas.append(f.omega)
+    period = 2.0 * math.pi / min(omegas) if omegas else 1.0
+    start = float(config.task.smooth_start)
+    return [start + period * k / count for k in range(count)]
+
+
+def references(config: Config, times: Sequence[float], step: float = 0.01
+               ) -> list[tuple[ReferencePoint, TaskReference]]:
+    """The task's references at ``times`` (s, increasing), walked from t = 0 in ``step`` s so
+    that an ``on_constraint`` module follows its branch as the running law does; with each, a
+    copy of the walked :class:`TaskReference` (the warm start a law at that time has)."""
+    ref = TaskReference(config)
+    out: list[tuple[ReferencePoint, TaskReference]] = []
+    t = 0.0
+    for target in times:
+        while t + step < target:
+            t += step
+            ref.at_lists(t)
+        snapshot = copy.deepcopy(ref)
+        out.append((ref.at(target), snapshot))
+        t = target
+    return out
+
+
+def _robot(config: Config, source: Source) -> RobotParams:
+    return config.nominal if source == "nominal" else config.plant
+
+
+def _link_force(dyn: ChainDynamics, mod: ModuleParams, i: int, ref: ReferencePoint,
+                q: float, qdot: float, qddot: float) -> tuple[float, float]:
+    """(M_ii, M_ii q̈ + bias_i + F_i) in kg·m² and N·m, the others at their references."""
+    qv = ref.q_d.tolist()
+    qdv = ref.qdot_d.tolist()
+    qv[i] = q
+    qdv[i] = qdot
+    M_ii, rest = dyn.row(i, qv, qdv, ref.qddot_d.tolist())
+    fr = mod.friction
+    friction = fr.link_viscous * qdot + fr.link_coulomb * math.tanh(
+        qdot / fr.coulomb_velocity_scale)
+    return M_ii, M_ii * qddot + rest + friction
+
+
+def _sech2(x: float) -> float:
+    c = math.cosh(min(abs(x), 350.0))
+    return 1.0 / (c * c)
+
+
+def drive_stiffness(mod: ModuleParams, tau: float, source: Source) -> float:
+    """dτ/dδ (N·m/rad) of the module's drive at transmitted torque ``tau`` (N·m): eq. 13's
+    slope (eqs. 9 and 11 in series), or the catalog curve's segment for a plant drive with
+    ``compliance: catalog``."""
+    tr = mod.transmission
+    if source == "plant" and tr.compliance == "catalog" and tr.catalog is not None:
+        c = tr.catalog
+        a = abs(tau)
+        return float(c.K1 if a < c.T1 else (c.K2 if a < c.T2 else c.K3))
+    return Compliance(mod.harmonic_drive, mod.gear_ratio).stiffness(tau)
+
+
+def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
+                    source: Source = "nominal", force_control: bool = True) -> OperatingPoint:
+    """Module ``joint``'s operating point at the reference ``ref`` (see the module doc).
+
+    Parameters
+    ----------
+    config : Config
+    joint : str
+    ref : ReferencePoint
+        :meth:`TaskReference.at` at the point's time.
+    source : {"nominal", "plant"}
+        Which parameters the plant is built from.
+    force_control : bool
+        Whether the module controls the constraint force (τ_d = J_Φ,i f_d is then part of the
+        operating torque: τ_0 = M_ii q̈ + bias_i + F_i - τ_d, eq. 17 with τ_c = τ_d).
+    """
+    robot = _robot(config, source)
+    i = robot.index(joint)
+    mod = robot.module(joint)
+    dyn = ChainDynamics(robot)
+    q0 = float(ref.q_d[i])
+    qd0 = float(ref.qdot_d[i])
+    qdd0 = float(ref.qddot_d[i])
+    M_ii, demand = _link_force(dyn, mod, i, ref, q0, qd0, qdd0)
+    tau_d = float(ref.J_phi[i]) * float(ref.f_d) if force_control else 0.0
+    tau0 = demand - tau_d
+    h = 1e-6
+    k_q = (_link_force(dyn, mod, i, ref, q0 + h, qd0, qdd0)[1]
+           - _link_force(dyn, mod, i, ref, q0 - h, qd0, qdd0)[1]) / (2.0 * h)
+    c_q = (_link_force(dyn, mod, i, ref, q0, qd0 + h, qdd0)[1]
+           - _link_force(dyn, mod, i, ref, q0, qd0 - h, qdd0)[1]) / (2.0 * h)
+    N = mod.gear_ratio
+    fr = mod.friction
+    S = fr.coulomb_velocity_scale * N
+    w0 = N * qd0
+    b_m = fr.motor_viscous + fr.motor_coulomb / S * _sech2(w0 / S)
+    c_t = 0.0
+    if source == "plant":
+        tr = mod.transmission
+        c_t = tr.damping
+        b_m += (tr.friction.coulomb + tr.friction.load * abs(tau0) / N) / S * _sech2(w0 / S)
+    plant = ModulePlant(inertia=M_ii, link_stiffness=k_q, link_damping=c_q,
+                        rotor_inertia=mod.rotor_inertia, rotor_damping=b_m,
+                        drive_stiffness=drive_stiffness(mod, tau0, source), drive_damping=c_t,
+                        gear_ratio=N)
+    nom = config.nominal.module(joint)
+    delta0 = Compliance(nom.harmonic_drive, nom.gear_ratio).deflection(tau0)
+    return OperatingPoint(t=float(ref.t), q=q0, qdot=qd0, qddot=qdd0, tau=tau0, tau_d=tau_d,
+                          deflection=delta0, plant=plant)
+
+
+def continuous_plant(p: ModulePlant, link: LinkModel = "free"
+                     ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(A, B, C) of the continuous plant (see the module doc).
+
+    Returns
+    -------
+    A : ndarray, shape (n, n)
+        State ``[q, q̇, θ_m, θ̇_m]`` (n = 4), or ``[θ_m, θ̇_m]`` (n = 2) with ``link="locked"``
+        (q ≡ q_0: the perturbation of the link is zero).
+    B : ndarray, shape (n, 1)
+        Input: the motor torque τ_m (N·m, motor side).
+    C : ndarray, shape (4, n)
+        Outputs ``[θ_m, q, θ̇_m, q̇]`` (the encoders' angles, then their velocities).
+    """
+    N = p.gear_ratio
+    K = p.drive_stiffness
+    c = p.drive_damping
+    J = p.rotor_inertia
+    if link == "free":
+        # τ_t = K (θ/N - q) + c (θ̇/N - q̇)  (eq. 13 linearized, plus the drive's damping)
+        tq = np.array([-K, -c, K / N, c / N])
+        A = np.zeros((4, 4))
+        A[0, 1] = 1.0
+        A[2, 3] = 1.0
+        A[1] = tq / p.inertia
+        A[1, 0] -= p.link_stiffness / p.inertia
+        A[1, 1] -= p.link_damping / p.inertia
+        A[3] = -tq / (N * J)
+        A[3, 3] -= p.rotor_damping / J
+        B = np.zeros((4, 1))
+        B[3, 0] = 1.0 / J
+        C = np.zeros((4, 4))
+        C[0, 2] = C[1, 0] = C[2, 3] = C[3, 1] = 1.0
+        return A, B, C
+    if link != "locked":
+        raise ValueError(f"link must be 'free' or 'locked', got {link!r}")
+    A = np.array([[0.0, 1.0],
+                  [-K / (N * N * J), -(c / (N * N) + p.rotor_damping) / J]])
+    B = np.array([[0.0], [1.0 / J]])
+    C = np.zeros((4, 2))
+    C[0, 0] = C[2, 1] = 1.0
+    return A, B, C
+
+
+def zero_order_hold(A: FloatArray, B: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """(A_d, B_d) of ``ẋ = A x + B u`` with ``u`` held over ``dt`` s (expm of the augmented
+    matrix ``[[A, B], [0, 0]] dt``)."""
+    n, m = B.shape
+    big = np.zeros((n + m, n + m))
+    big[:n, :n] = A * dt
+    big[:n, n:] = B * dt
+    E = scipy.linalg.expm(big)
+    return E[:n, :n].copy(), E[:n, n:].copy()
+
+
+def discrete_plant(p: ModulePlant, dt: float, link: LinkModel = "free",
+                   velocities: bool = False) -> StateSpace:
+    """The plant sampled at ``dt`` s with a zero-order hold; outputs ``[θ_m, q]`` (plus
+    ``[θ̇_m, q̇]`` with ``velocities``), D = 0."""
+    A, B, C = continuous_plant(p, link)
+    Ad, Bd = zero_order_hold(A, B, dt)
+    Cy = C if velocities else C[:2]
+    return StateSpace(A=Ad, B=Bd, C=Cy.copy(), D=np.zeros((Cy.shape[0], 1)), dt=dt)
+
+
+# ----------------------------------------------------------------------------------------
+# The law
+
+
+def free_space_baseline(config: Config, duration: float, step: float = 0.01
+                        ) -> FreeSpaceBaseline:
+    """A free-space baseline τ_free(t) from the nominal model along the task (the torque a
+    perfect free-space run of the same references needs), every ``step`` s up to
+    ``duration`` s. Only its value at the operating point matters (it sets where z_τ sits);
+    the linearization does not depend on it."""
+    t = np.arange(0.0, duration + step, step)
+    robot = config.nominal
+    dyn = ChainDynamics(robot)
+    names = robot.names
+    tau = np.zeros((t.size, len(names)))
+    walker = TaskReference(config)
+    for k, tk in enumerate(t.tolist()):
+        ref = walker.at(tk)
+        for i, j in enumerate(names):
+            tau[k, i] = _link_force(dyn, robot.module(j), i, ref, float(ref.q_d[i]),
+                                    float(ref.qdot_d[i]), float(ref.qddot_d[i]))[1]
+    return FreeSpaceBaseline(time=t, torque=tau, names=tuple(names),
+                             fingerprint="loop_stability:nominal")
+
+
+def law_state(law: JointModuleLaw) -> FloatArray:
+    """The law's linearized state ``[x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev]``."""
+    lo, mo = law.link_observer, law.motor_observer
+    return np.array([*law.x_c.tolist(), law.e_int, law.z_tau, lo.angle, lo.velocity,
+                     mo.angle, mo.velocity, law.last_motor_torque])
+
+
+def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
+    """Write :func:`law_state` values back into ``law``."""
+    nc = law.nc
+    law.x_c[:] = s[:nc]
+    law.e_int = float(s[nc])
+    law.z_tau = float(s[nc + 1])
+    law.link_observer.initialized = True
+    law.link_observer.angle = float(s[nc + 2])
+    law.link_observer.velocity = float(s[nc + 3])
+    law.motor_observer.initialized = True
+    law.motor_observer.angle = float(s[nc + 4])
+    law.motor_observer.velocity = float(s[nc + 5])
+    law.last_motor_torque = float(s[nc + 6])
+
+
+def law_steps(law: JointModuleLaw) -> FloatArray:
+    """The finite-difference steps of :func:`law_state`'s entries (its natural scales)."""
+    return np.array([_STATE_STEPS[0]] * law.nc + list(_STATE_STEPS[1:]))
+
+
+def _frozen(*args: object) -> None:
+    """Stands in for :meth:`RbfCompensator.adapt`: the weights stay where they are."""
+
+
+def copy_law(law: JointModuleLaw) -> JointModuleLaw:
+    """A deep copy of ``law`` that shares its read-only parts (configuration, gains,
+    baseline, nominal model, constraint, the RBF compensator once frozen by :func:`law_at`):
+    every state it updates is its own."""
+    ref = law.reference
+    shared: list[object] = [law.config, law.gains, law.baseline, law.nominal, law.constraint,
+                            ref.constraint, ref.task, ref.signals, law.rbf.params,
+                            law.estimator.compliance, law.rbf]
+    memo: dict[int, Any] = {id(o): o for o in shared if o is not None}
+    return copy.deepcopy(law, memo)
+
+
+def _sample(t: float, y: FloatArray) -> ModuleSample:
+    if y.size == 4:
+        return ModuleSample(stamp=t, motor_angle=float(y[0]), link_angle=float(y[1]),
+                            motor_velocity=float(y[2]), link_velocity=float(y[3]))
+    return ModuleSample(stamp=t, motor_angle=float(y[0]), link_angle=float(y[1]))
+
+
+def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline | None,
+           op: OperatingPoint, ref_warm: TaskReference | None = None
+           ) -> tuple[JointModuleLaw, FloatArray, FloatArray]:
+    """A law placed at the operating point: (law, state s_0, input y_0).
+
+    The observers hold the state that predicts the operating angles exactly
+    (``x̂ = q_0 - T q̇_0``, ``v̂ = q̇_0``, likewise the motor at ``θ_0 = N (q_0 + δ_0)``), the
+    controller and the integrals are zero, τ_prev is the law's own command there, and the
+    RBF compensator no longer adapts (its weights stay at their reset values).
+
+    Raises
+    ------
+    ValueError
+        When the command saturates or the torque estimate is flagged at the point.
+    """
+    law = JointModuleLaw(config, joint, gains, baseline)
+    dt = config.simulation.control_period
+    law._discretize(dt)          # once, so that no copy recomputes the controller's ZOH
+    law.rbf.adapt = _frozen      # type: ignore[method-assign]  # RBF weights held fixed
+    if ref_warm is not None:
+        law.reference = copy.deepcopy(ref_warm)
+    N = config.nominal.module(joint).gear_ratio
+    theta0 = N * (op.q + op.deflection)
+    w0 = N * op.qdot
+    nc = law.nc
+    s0 = np.zeros(nc + 7)
+    s0[nc + 2] = op.q - dt * op.qdot
+    s0[nc + 3] = op.qdot
+    s0[nc + 4] = theta0 - dt * w0
+    s0[nc + 5] = w0
+    velocities = config.plant.module(joint).encoders.publish_velocity
+    y0 = np.array([theta0, op.q, w0, op.qdot] if velocities else [theta0, op.q])
+    for _ in range(3):       # τ_prev = the command itself (matters in "command" mode only)
+        trial = copy_law(law)
+        set_law_state(trial, s0)
+        cmd = trial.update(_sample(op.t, y0), dt)
+        s0[nc + 6] = cmd.motor_torque
+    if cmd.telemetry.saturated or cmd.telemetry.estimate_flag:
+        raise ValueError(f"{joint}: at t = {op.t:g} s the motor command "
+                         f"({cmd.motor_torque:.4g} N·m) saturates or the torque estimate is "
+                         f"flagged: the loop is not linear there")
+    set_law_state(law, s0)
+    return law, s0, y0
+
+
+def linearize_law(law: JointModuleLaw, s0: FloatArray, y0: FloatArray, t: float, dt: float
+                  ) -> StateSpace:
+    """(A_L, B_L, C_L, D_L) of ``JointModuleLaw.update`` at (s_0, y_0), stamp ``t``, period
+    ``dt``, by central differences on copies (:func:`copy_law`) of ``law``.
+
+    Returns
+    -------
+    StateSpace
+        A: (n_s, n_s), B: (n_s, n_y), C: (1, n_s), D: (1, n_y); state as :func:`law_state`,
+        input ``[θ_m, q(, θ̇_m, q̇)]`` (rad, rad(/s)), output τ_m (N·m, motor side).
+    """
+    hs = law_steps(law)
+    hy = np.array(_INPUT_STEPS[:y0.size])
+
+    def run(s: FloatArray, y: FloatArray) -> tuple[FloatArray, float]:
+        trial = copy_law(law)
+        set_law_state(trial, s)
+        cmd = trial.update(_sample(t, y), dt)
+        return law_state(trial), cmd.motor_torque
+
+    ns, ny = s0.size, y0.size
+    A = np.zeros((ns, ns))
+    B = np.zeros((ns, ny))
+    C = np.zeros((1, ns))
+    D = np.zeros((1, ny))
+    for j in range(ns):
+        e = np.zeros(ns)
+        e[j] = hs[j]
+        sp, up = run(s0 + e, y0)
+        sm, um = run(s0 - e, y0)
+        A[:, j] = (sp - sm) / (2.0 * hs[j])
+        C[0, j] = (up - um) / (2.0 * hs[j])
+    for j in range(ny):
+        e = np.zeros(ny)
+        e[j] = hy[j]
+        sp, up = run(s0, y0 + e)
+        sm, um = run(s0, y0 - e)
+        B[:, j] = (sp - sm) / (2.0 * hy[j])
+        D[0, j] = (up - um) / (2.0 * hy[j])
+    return StateSpace(A=A, B=B, C=C, D=D, dt=dt)
+
+
+# ----------------------------------------------------------------------------------------
+# The closed loop
+
+
+def closed_loop(plant: StateSpace, law: StateSpace, gain: float = 1.0, delay: int = 0
+                ) -> FloatArray:
+    """The closed-loop matrix of plant and law with ``u_applied,k = gain · u_k-delay``.
+
+    State ``[x (n_p), s (n_L), w_1..w_delay]`` with ``w_j`` the command computed j samples
+    ago; ``u_k = C_L s_k + D_L C_p x_k`` (the law answers y_k = C_p x_k; D_p = 0).
+
+    Returns
+    -------
+    ndarray, shape (n_p + n_L + delay, n_p + n_L + delay)
+    """
+    Ap, Bp, Cp = plant.A, plant.B, plant.C
+    AL, BL, CL, DL = law.A, law.B, law.C, law.D
+    n_p, n_l = Ap.shape[0], AL.shape[0]
+    n = n_p + n_l + delay
+    M = np.zeros((n, n))
+    u_x = DL @ Cp                      # (1, n_p): the command's dependence on x
+    M[n_p:n_p + n_l, :n_p] = BL @ Cp
+    M[n_p:n_p + n_l, n_p:n_p + n_l] = AL
+    if delay == 0:
+        M[:n_p, :n_p] = Ap + gain * Bp @ u_x
+        M[:n_p, n_p:n_p + n_l] = gain * Bp @ CL
+    else:
+        M[:n_p, :n_p] = Ap
+        M[:n_p, n - 1] = gain * Bp[:, 0]
+        r = n_p + n_l                  # w_1 = u_k
+        M[r, :n_p] = u_x[0]
+        M[r, n_p:n_p + n_l] = CL[0]
+        for j in range(1, delay):
+            M[r + j, r + j - 1] = 1.0
+    return M
+
+
+def _scales(n_p: int, steps: FloatArray) -> FloatArray:
+    plant = _PLANT_SCALES if n_p == 4 else _PLANT_SCALES[2:]
+    return np.concatenate([np.array(plant), steps])
+
+
+def modes(plant: StateSpace, law: StateSpace, steps: FloatArray
+          ) -> tuple[list[complex], list[complex]]:
+    """(visible, hidden) eigenvalues of the loop at gain 1, no extra delay.
+
+    A mode is hidden when its eigenvector's plant part and command ``u = C_L s + D_L C_p x``
+    are below ``HIDDEN_TOLERANCE`` of the whole, every state measured in its
+    finite-difference step (so that all count in comparable units).
+    """
+    M = closed_loop(plant, law)
+    n_p = plant.A.shape[0]
+    u_row = np.concatenate([(law.D @ plant.C)[0], law.C[0]])
+    scales = _scales(n_p, steps)
+    w, V = np.linalg.eig(M)
+    visible: list[complex] = []
+    hidden: list[complex] = []
+    for k in range(w.size):
+        v = V[:, k] / scales
+        u = abs(u_row @ V[:, k]) / _COMMAND_SCALE
+        seen = math.sqrt(float(np.sum(np.abs(v[:n_p]) ** 2)) + u * u)
+        total = float(np.linalg.norm(v)) + u
+        (hidden if seen < HIDDEN_TOLERANCE * total else visible).append(complex(w[k]))
+    return visible, hidden
+
+
+def visible_radius(M: FloatArray, hidden: Sequence[complex]) -> float:
+    """Largest |z| of ``M``'s eigenvalues once each hidden eigenvalue is taken out (the
+    nearest one: a hidden mode has no command, so neither a gain nor a delay on the command
+    moves it)."""
+    w = list(np.linalg.eigvals(M))
+    for h in hidden:
+        k = min(range(len(w)), key=lambda j: abs(w[j] - h))
+        w.pop(k)
+    return max(abs(z) for z in w)
+
+
+def spectral_radius(plant: StateSpace, law: StateSpace, steps: FloatArray,
+                    gain: float = 1.0, delay: int = 0) -> float:
+    """Largest |z| of the visible modes of the loop with ``gain`` and ``delay`` (samples)."""
+    _, hidden = modes(plant, law, steps)
+    return visible_radius(closed_loop(plant, law, gain, delay), hidden)
+
+
+def _bisect(stable: Callable[[float], bool], good: float, bad: float, rel: float = 1e-3
+            ) -> float:
+    while abs(bad - good) > rel * good:
+        mid = math.sqrt(good * bad)
+        if stable(mid):
+            good = mid
+        else:
+            bad = mid
+    return good
+
+
+def gain_margins(plant: StateSpace, law: StateSpace, hidden: Sequence[complex]
+                 ) -> tuple[float, float]:
+    """(upper, lower) gain margins in dB (see :class:`PointStability`); ``hidden`` are the
+    hidden eigenvalues of the loop (:func:`modes`)."""
+    def stable(a: float) -> bool:
+        return visible_radius(closed_loop(plant, law, a), hidden) < 1.0
+
+    if not stable(1.0):
+        return math.nan, math.nan
+    out: list[float] = []
+    for factor in (2.0, 0.5):
+        a = 1.0
+        found = math.inf if factor > 1 else 0.0
+        while 1.0 / GAIN_SEARCH_MAX <= a * factor <= GAIN_SEARCH_MAX:
+            if not stable(a * factor):
+                found = _bisect(stable, a, a * factor)
+                break
+            a *= factor
+        out.append(20.0 * math.log10(found) if 0.0 < found < math.inf else
+                   (math.inf if found == math.inf else -math.inf))
+    return out[0], out[1]
+
+
+def delay_margin(plant: StateSpace, law: StateSpace, hidden: Sequence[complex]) -> int:
+    """Largest d with spectral radius < 1 for every extra command delay 0..d (samples)."""
+    if visible_radius(closed_loop(plant, law), hidden) >= 1.0:
+        return -1
+    for d in range(1, DELAY_SEARCH_MAX + 1):
+        if visible_radius(closed_loop(plant, law, 1.0, d), hidden) >= 1.0:
+            return d - 1
+    return DELAY_SEARCH_MAX
+
+
+def analyze_point(plant: StateSpace, law: StateSpace, steps: FloatArray, op: OperatingPoint,
+                  margins: bool = True) -> PointStability:
+    """Spectral radius, modes and margins of one linearized loop."""
+    vis, hid = modes(plant, law, steps)
+    dt = plant.dt
+    all_modes = [Mode.of(z, dt) for z in vis]
+    dominant = max(all_modes, key=lambda m: m.magnitude)
+    osc = [m for m in all_modes if m.z.imag > 0.0]
+    least = min(osc, key=lambda m: m.damping) if osc else None
+    gm, gl = gain_margins(plant, law, hid) if margins else (math.nan, math.nan)
+    dm = delay_margin(plant, law, hid) if margins else -1
+    return PointStability(point=op, spectral_radius=dominant.magnitude, dominant=dominant,
+                          least_damped=least, hidden=tuple(hid), gain_margin_db=gm,
+                          gain_margin_low_db=gl, delay_margin=dm)
+
+
+# ----------------------------------------------------------------------------------------
+# Whole modules
+
+Variant = tuple[Source, LinkModel]
+#: What :func:`analyze_module` checks by default: the nominal loop with a free link, the same
+#: with the link held by the constraint (only for a module the constraint involves) and the
+#: nominal law on the configuration's true plant parameters.
+VARIANTS: tuple[Variant, ...] = (("nominal", "free"), ("nominal", "locked"), ("plant", "free"))
+
+
+def _linearized_law(config: Config, joint: str, gains: Gains,
+                    baseline: FreeSpaceBaseline | None, ref: ReferencePoint,
+                    warm: TaskReference, constrained: bool
+                    ) -> tuple[StateSpace, OperatingPoint, FloatArray, bool]:
+    op = operating_point(config, joint, ref, source="nominal", force_control=constrained)
+    law, s0, y0 = law_at(config, joint, gains, baseline, op, warm)
+    L = linearize_law(law, s0, y0, ref.t, config.simulation.control_period)
+    return L, op, law_steps(law), y0.size == 4
+
+
+def linearize(config: Config, joint: str, gains: Gains, t: float, *,
+              source: Source = "nominal", link: LinkModel = "free"
+              ) -> tuple[StateSpace, StateSpace, OperatingPoint, FloatArray]:
+    """Plant and law of module ``joint`` linearized at task time ``t`` (s).
+
+    Returns
+    -------
+    (plant, law, op, steps)
+        The discrete plant (:func:`discrete_plant`), the law (:func:`linearize_law`, at its
+        nominal operating point), the plant's operating point and the law state's scales.
+    """
+    constrained = make_constraint(config.constraint, config.nominal).active
+    baseline = free_space_baseline(config, t + 1.0) if constrained else None
+    ((ref, warm),) = references(config, [t])
+    L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
+                                               constrained)
+    op_v = op if source == "nominal" else operating_point(
+        config, joint, ref, source=source, force_control=constrained)
+    P = discrete_plant(op_v.plant, config.simulation.control_period, link, velocities)
+    return P, L, op_v, steps
+
+
+def analyze_module(config: Config, joint: str, gains: Gains, *,
+                   variants: Sequence[Variant] = VARIANTS,
+                   times: Sequence[float] | None = None, margins: bool = True
+                   ) -> dict[Variant, ModuleStability]:
+    """The loop of module ``joint`` at ``times`` (default :func:`task_times`: 8 points).
+
+    The law is linearized once per point, at its own (nominal) operating point, and closed
+    with each variant's plant. ``("nominal", "locked")`` is skipped for a module whose
+    constraint Jacobian column J_Φ,i is zero at every point (the constraint does not hold it).
+
+    Returns
+    -------
+    dict
+        (source, link) -> :class:`ModuleStability`, in the order of ``variants``.
+    """
+    ts = list(times) if times is not None else task_times(config)
+    dt = config.simulation.control_period
+    constrained = make_constraint(config.constraint, config.nominal).active
+    baseline = free_space_baseline(config, max(ts) + 1.0) if constrained else None
+    i = config.nominal.index(joint)
+    walked = references(config, ts)
+    held = constrained and any(abs(float(r.J_phi[i])) > 1e-9 for r, _ in walked)
+    todo = [v for v in variants if v[1] == "free" or held]
+    points: dict[Variant, list[PointStability]] = {v: [] for v in todo}
+    for ref, warm in walked:
+        L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
+                                                   constrained)
+        for source, link in todo:
+            op_v = op if source == "nominal" else operating_point(
+                config, joint, ref, source=source, force_control=constrained)
+            P = discrete_plant(op_v.plant, dt, link, velocities)
+            points[(source, link)].append(analyze_point(P, L, steps, op_v, margins))
+    return {v: ModuleStability(joint=joint, source=v[0], link=v[1], points=tuple(points[v]))
+            for v in todo}
+
+
+def analyze(config: Config, gains: Gains, *, variants: Sequence[Variant] = VARIANTS,
+            times: Sequence[float] | None = None
+            ) -> dict[str, dict[Variant, ModuleStability]]:
+    """:func:`analyze_module` for every module of ``config``, by name."""
+    return {j: analyze_module(config, j, gains, variants=variants, times=times)
+            for j in config.nominal.names}
+
+
+def loop_section(results: dict[str, dict[Variant, ModuleStability]]) -> dict[str, Any]:
+    """The ``loop`` section of a gains file: per module the nominal free-link figures, and
+    under ``variants`` every check by name (``nominal_free``, ``nominal_locked``,
+    ``plant_free``)."""
+    out: dict[str, Any] = {}
+    for joint, by_variant in results.items():
+        first = next(iter(by_variant.values()))
+        entry = first.to_dict()
+        entry["variants"] = {f"{s}_{lk}": r.to_dict() for (s, lk), r in by_variant.items()}
+        out[joint] = entry
+    return out
