@@ -59,7 +59,13 @@ def _load(target: str) -> Subcommand:
 
 
 class _GainsCommand:
-    """``hdforce gains --config CONFIG [--out GAINS.yaml]``."""
+    """``hdforce gains --config CONFIG [--out GAINS.yaml] [--no-loop]``.
+
+    After the synthesis, each module's sampled loop is checked (:mod:`hdforce.loop_stability`:
+    spectral radius, gain and delay margins at 8 points of the task) and one ``loop:`` line
+    per module is printed and written to the gains file's ``loop`` section, followed by the
+    same check with the link held by the constraint and on the plant's true parameters.
+    """
 
     def add_parser(self, subparsers: Any) -> None:
         p = subparsers.add_parser("gains", help=COMMANDS["gains"][1],
@@ -67,6 +73,8 @@ class _GainsCommand:
         p.add_argument("--config", required=True, help="configuration YAML")
         p.add_argument("--out", default=None,
                        help="gains YAML to write (default: print only)")
+        p.add_argument("--no-loop", action="store_true",
+                       help="skip the stability check of the sampled loop")
 
     def run(self, args: argparse.Namespace) -> int:
         import numpy as np
@@ -77,6 +85,9 @@ class _GainsCommand:
 
         config = load_config(args.config)
         g = synthesize(config.controller.synthesis)
+        loop_lines: list[str] = []
+        if not args.no_loop:
+            g, loop_lines = _with_loop(config, g)
         if args.out is not None:
             save_gains(g, args.out)
         s = config.controller.synthesis
@@ -93,9 +104,38 @@ class _GainsCommand:
         print(f"controller A_c eigenvalues (1/s): {ctrl}")
         print(f"solve time: {g.solve_time_s * 1e3:.1f} ms ({g.solver}, cvxpy "
               f"{g.cvxpy_version})")
+        for line in loop_lines:
+            print(line)
         if args.out is not None:
             print(f"wrote {args.out}")
         return 0
+
+
+def _with_loop(config: Any, g: Any) -> tuple[Any, list[str]]:
+    """``g`` with its ``loop`` section for ``config``, and the lines to print."""
+    import dataclasses
+
+    from hdforce import loop_stability as ls
+
+    lines: list[str] = []
+    results: dict[str, dict[ls.Variant, ls.ModuleStability]] = {}
+    errors: dict[str, str] = {}
+    for joint in config.nominal.names:
+        try:
+            results[joint] = ls.analyze_module(config, joint, g)
+        except ValueError as exc:       # saturated or flagged at a point: not linear there
+            errors[joint] = str(exc)
+    section: dict[str, Any] = {"config_fingerprint": config.fingerprint(),
+                               **ls.loop_section(results)}
+    for joint in config.nominal.names:
+        if joint in errors:
+            section[joint] = {"error": errors[joint]}
+            lines.append(f"{joint} loop: not checked: {errors[joint]}")
+            continue
+        for k, ((source, link), r) in enumerate(results[joint].items()):
+            label = joint if k == 0 else f"{joint} ({source} parameters, {link} link)"
+            lines.append(f"{label} {r.summary()}")
+    return dataclasses.replace(g, loop=section), lines
 
 
 GAINS = _GainsCommand()

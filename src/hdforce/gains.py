@@ -9,6 +9,12 @@ corrected, docs/design.md §6).
 A gains file records the fingerprint of the synthesis section it was made from;
 :func:`load_gains` refuses a file whose fingerprint does not match the configuration
 ("stale gains"), so that a node never runs with gains that belong to other settings.
+
+``hdforce gains`` also writes a ``loop`` section: per module, the figures of the stability
+check of the sampled loop (:mod:`hdforce.loop_stability`) for the configuration it was run on
+(its fingerprint is in ``loop.config_fingerprint``). It is a report, not an input: it takes no
+part in the fingerprint or the staleness test, and a file without it (older files, or gains
+written by ``hdforce run``) loads the same (``Gains.loop`` is then empty).
 """
 
 from __future__ import annotations
@@ -85,6 +91,9 @@ class Gains:
         :func:`synthesis_fingerprint` of the settings the gains were made from.
     solver, cvxpy_version : str
         Provenance.
+    loop : dict
+        The ``loop`` section as written by ``hdforce gains`` (stability figures per module,
+        :func:`hdforce.loop_stability.loop_section`); empty when the file has none.
     """
 
     A_c: Array
@@ -102,6 +111,7 @@ class Gains:
     gamma_min: float = math.nan
     solver: str = "CLARABEL"
     cvxpy_version: str = ""
+    loop: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @property
     def order(self) -> int:
@@ -133,6 +143,7 @@ def gains_to_dict(g: Gains) -> dict[str, Any]:
         "D_c": _matrix_list(g.D_c),
         "P": _matrix_list(g.P),
         "B_e": _matrix_list(g.B_e),
+        **({"loop": g.loop} if g.loop else {}),
     }
 
 
@@ -242,6 +253,9 @@ def load_gains(path: str | Path, config: Config | None = None) -> Gains:
     poles = re_p + 1j * im_p
     if not np.all(np.isfinite(poles)):
         raise GainsError(f"{file}: poles: must hold {n_e} finite values")
+    loop = data.get("loop", {})
+    if not isinstance(loop, dict):
+        raise GainsError(f"{file}: loop: must be a mapping (stability figures per module)")
     gamma = _number(data, "gamma", file)
     hinf = _number(data, "hinf_norm", file)
     if not (math.isfinite(gamma) and math.isfinite(hinf) and gamma > 0 and hinf > 0):
@@ -250,7 +264,8 @@ def load_gains(path: str | Path, config: Config | None = None) -> Gains:
         A_c=A_c, B_c=B_c, C_c=C_c, D_c=D_c, P=P, gamma=gamma, hinf_norm=hinf, poles=poles,
         solve_time_s=_number(data, "solve_time_s", file), plant=plant, fingerprint=fingerprint,
         B_e=B_e, gamma_min=float(data.get("gamma_min", math.nan)),
-        solver=str(data.get("solver", "")), cvxpy_version=str(data.get("cvxpy_version", "")))
+        solver=str(data.get("solver", "")), cvxpy_version=str(data.get("cvxpy_version", "")),
+        loop=loop)
     if config is not None:
         want = synthesis_fingerprint(config.controller.synthesis)
         if fingerprint != want or plant != config.controller.synthesis.plant:

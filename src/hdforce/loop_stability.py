@@ -345,15 +345,16 @@ class ModuleStability:
 
 
 def _finite_or_str(x: float) -> float | str:
-    """YAML has no portable inf/nan for every reader: those are written as strings."""
+    """A number, or the string of :func:`_db` for nan and a margin beyond the searched range."""
     return float(x) if math.isfinite(x) else _db(x)
 
 
 def _db(x: float) -> str:
     if math.isnan(x):
         return "nan"
-    if math.isinf(x):
-        return "inf" if x > 0 else "-inf"
+    if math.isinf(x):     # no crossing within the searched range
+        bound = 20.0 * math.log10(GAIN_SEARCH_MAX)
+        return f"> {bound:g}" if x > 0 else f"< {-bound:g}"
     return f"{x:.2f}"
 
 
@@ -643,7 +644,7 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
     law = JointModuleLaw(config, joint, gains, baseline)
     dt = config.simulation.control_period
     law._discretize(dt)          # once, so that no copy recomputes the controller's ZOH
-    law.rbf.adapt = _frozen      # type: ignore[method-assign]  # RBF weights held fixed
+    law.rbf.adapt = _frozen      # type: ignore[method-assign,assignment]  # weights held
     if ref_warm is not None:
         law.reference = copy.deepcopy(ref_warm)
     N = config.nominal.module(joint).gear_ratio
@@ -786,7 +787,7 @@ def visible_radius(M: FloatArray, hidden: Sequence[complex]) -> float:
     for h in hidden:
         k = min(range(len(w)), key=lambda j: abs(w[j] - h))
         w.pop(k)
-    return max(abs(z) for z in w)
+    return float(max(abs(z) for z in w))
 
 
 def spectral_radius(plant: StateSpace, law: StateSpace, steps: FloatArray,
@@ -943,13 +944,14 @@ def analyze(config: Config, gains: Gains, *, variants: Sequence[Variant] = VARIA
 
 
 def loop_section(results: dict[str, dict[Variant, ModuleStability]]) -> dict[str, Any]:
-    """The ``loop`` section of a gains file: per module the nominal free-link figures, and
-    under ``variants`` every check by name (``nominal_free``, ``nominal_locked``,
-    ``plant_free``)."""
+    """The ``loop`` section of a gains file: per module the figures of the first variant
+    (the nominal loop with a free link), and under ``variants`` the others by name
+    (``nominal_locked``, ``plant_free``)."""
     out: dict[str, Any] = {}
     for joint, by_variant in results.items():
-        first = next(iter(by_variant.values()))
-        entry = first.to_dict()
-        entry["variants"] = {f"{s}_{lk}": r.to_dict() for (s, lk), r in by_variant.items()}
+        items = list(by_variant.items())
+        entry = items[0][1].to_dict()
+        if len(items) > 1:
+            entry["variants"] = {f"{s}_{lk}": r.to_dict() for (s, lk), r in items[1:]}
         out[joint] = entry
     return out
