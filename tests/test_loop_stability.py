@@ -1,0 +1,310 @@
+"""The stability check of the sampled loop (hdforce.loop_stability) against independent references.
+
+(a) the discretization and the loop assembly against python-control and a closed form (a pure
+mass under a PD law with extra command delays), and the law's linearization against the parts
+of it that are known in closed form; (b) the predicted modes against a fit of a simulated step
+response of the same module (nonlinear law, nonlinear plant, integrated here, independently of
+the module's linear plant); (c) a configuration the check calls unstable diverges in that
+simulation, the shipped one does not; (d) ``hdforce gains`` prints and writes the figures, and a
+gains file without them still loads.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+import warnings
+from pathlib import Path
+from typing import Any
+
+import control
+import numpy as np
+import pytest
+import scipy.linalg
+
+from hdforce import loop_stability as ls
+from hdforce.cli import main
+from hdforce.config import Config, load_config
+from hdforce.control_law import JointModuleLaw, ModuleSample
+from hdforce.controller_gains import gains_for
+from hdforce.dynamics import ChainDynamics
+from hdforce.gains import Gains, load_gains, save_gains
+from hdforce.harmonic_drive import Compliance
+from hdforce.velocity_observer import observer_gains
+
+CONFIG_A = "config/config_a.yaml"
+IDEAL_B = "config/ideal/config_b.yaml"
+T0 = 3.0            # s: the operating point of (b) and (c), inside the task's first period
+
+
+# ----------------------------------------------------------------------------------------
+# (a) the math
+
+
+def _mass_pd(m: float, kp: float, kd: float, T: float) -> tuple[ls.StateSpace, ls.StateSpace]:
+    """A mass m (kg) behind a zero-order hold, and the PD law u = -kp y - kd (y - y_prev)/T."""
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0 / m]])
+    Ad, Bd = ls.zero_order_hold(A, B, T)
+    plant = ls.StateSpace(A=Ad, B=Bd, C=np.array([[1.0, 0.0]]), D=np.zeros((1, 1)), dt=T)
+    law = ls.StateSpace(A=np.zeros((1, 1)), B=np.ones((1, 1)), C=np.array([[kd / T]]),
+                        D=np.array([[-kp - kd / T]]), dt=T)
+    return plant, law
+
+
+def test_zero_order_hold_and_loop_match_python_control_and_a_closed_form() -> None:
+    m, kp, kd, T = 2.0, 400.0, 40.0, 1e-3
+    plant, law = _mass_pd(m, kp, kd, T)
+    # ZOH of the double integrator in closed form.
+    assert np.allclose(plant.A, [[1.0, T], [0.0, 1.0]], atol=1e-15)
+    assert np.allclose(plant.B[:, 0], [T * T / (2 * m), T / m], rtol=1e-12)
+    P = control.c2d(control.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0 / m]], [[1.0, 0.0]], 0),
+                    T, "zoh")
+    Lc = control.ss(law.A, law.B, law.C, law.D, T)
+    for gain, delay in [(1.0, 0), (3.0, 0), (1.0, 2), (0.5, 5)]:
+        z_delay = control.tf([1.0], [1.0] + [0.0] * delay, T)
+        loop = control.feedback(P, gain * z_delay * Lc, sign=1)   # u = gain L y, delayed
+        want = np.sort_complex(control.poles(loop))
+        got = np.sort_complex(np.linalg.eigvals(ls.closed_loop(plant, law, gain, delay)))
+        assert got.size == want.size
+        assert np.allclose(got, want, atol=1e-6), (gain, delay)
+    # Closed form without delay: (z-1)^2 z - (T²/2m)(z+1)(-(kp + kd/T) z + kd/T) = 0.
+    c = T * T / (2 * m)
+    a, b = -(kp + kd / T), kd / T
+    poly = np.polysub(np.polymul([1.0, -2.0, 1.0], [1.0, 0.0]),
+                      c * np.polymul([1.0, 1.0], [a, b]))
+    want_rho = max(abs(np.roots(poly)))
+    steps = np.array([1e-6])
+    assert ls.spectral_radius(plant, law, steps) == pytest.approx(want_rho, rel=1e-9)
+
+
+def test_gain_and_delay_margins_match_python_control() -> None:
+    m, kp, kd, T = 2.0, 400.0, 40.0, 1e-3
+    plant, law = _mass_pd(m, kp, kd, T)
+    P = control.c2d(control.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0 / m]], [[1.0, 0.0]], 0),
+                    T, "zoh")
+    Lc = control.ss(law.A, law.B, law.C, law.D, T)
+    with warnings.catch_warnings():     # python-control falls back to its frd method here
+        warnings.simplefilter("ignore", UserWarning)
+        gm = control.stability_margins(-Lc * P)[0]      # negative-feedback loop gain
+    up, low = ls.gain_margins(plant, law, [])
+    assert up == pytest.approx(20 * math.log10(gm), abs=0.02)
+    assert math.isinf(low) and low < 0          # a mass under PD: stable down to gain 0+
+    # Delay margin: the largest d whose poles (python-control) are all inside the circle.
+    d_ref = -1
+    for d in range(0, 60):
+        z_delay = control.tf([1.0], [1.0] + [0.0] * d, T)
+        if max(abs(control.poles(control.feedback(P, z_delay * Lc, sign=1)))) >= 1.0:
+            break
+        d_ref = d
+    assert 0 < d_ref < 59
+    assert ls.delay_margin(plant, law, []) == d_ref
+
+
+@pytest.fixture(scope="module")
+def config_a() -> tuple[Config, Gains]:
+    cfg = load_config(CONFIG_A)
+    return cfg, gains_for(cfg)
+
+
+def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config, Gains]
+                                                         ) -> None:
+    cfg, g = config_a
+    T = cfg.simulation.control_period
+    P, L, op, _ = ls.linearize(cfg, "joint1", g, T0)
+    nc = g.A_c.shape[0]
+    # The LMI controller's own ZOH (eqs. 57-60 discretized): the x_c block.
+    assert np.allclose(L.A[:nc, :nc], scipy.linalg.expm(g.A_c * T), rtol=1e-6, atol=1e-9)
+    # ∫e: e_int+ = e_int + T (q - q_d).
+    assert L.A[nc, nc] == pytest.approx(1.0, abs=1e-9)
+    assert L.B[nc, 1] == pytest.approx(T, rel=1e-6)
+    # The link observer (alpha-beta, 150 Hz, 0.7): x̂+ = (1-l1)(x̂ + T v̂) + l1 y,
+    # v̂+ = v̂ + (l2/T)(y - x̂ - T v̂).
+    l1, l2 = observer_gains(150.0, 0.7, T)
+    xi, vi = nc + 2, nc + 3
+    assert np.allclose(L.A[xi, [xi, vi]], [1 - l1, T * (1 - l1)], rtol=1e-6)
+    assert np.allclose(L.A[vi, [xi, vi]], [-l2 / T, 1 - l2], rtol=1e-6)
+    assert L.B[xi, 1] == pytest.approx(l1, rel=1e-6)
+    # The force integral: z+ = z + k_τ T (τ_free - τ̂ - τ_d), τ̂ of eq. 14 with slope K_s.
+    k_tau = cfg.controller.force.integral_gain
+    N = cfg.nominal.module("joint1").gear_ratio
+    K_s = Compliance(cfg.nominal.module("joint1").harmonic_drive, N).stiffness(op.tau)
+    assert L.B[nc + 1, 0] == pytest.approx(-k_tau * T * K_s / N, rel=1e-4)
+    # The plant's drive stiffness is eq. 13's slope at the operating torque.
+    assert op.plant.drive_stiffness == pytest.approx(K_s, rel=1e-12)
+    assert 7000.0 < K_s < 10000.0      # between eq. 13's value at 0 N·m and K_fo
+
+
+# ----------------------------------------------------------------------------------------
+# (b), (c): a nonlinear simulation of the same module
+
+
+def _simulate(cfg: Config, joint: str, gains: Gains, t0: float, duration: float,
+              step: float) -> np.ndarray:
+    """The module alone, nonlinear: its law (JointModuleLaw, adapting as it runs) and its
+    nominal plant (eq. 13's spring through Compliance.torque_from_deflection, the link row of
+    the chain with the other modules at their references, Coulomb friction, the constraint
+    torque τ_d(t) as the exogenous input), RK4 at half the control period with the command
+    held (lockstep). ``step`` (N·m) is added to the motor command from t0 on. The initial
+    state is the operating point at t0 (from loop_stability, nothing else is). Returns the
+    samples' (q, θ_m) (n, 2); stops early when the state is no longer finite.
+    """
+    dt = cfg.simulation.control_period
+    nom = cfg.nominal
+    i = nom.index(joint)
+    mod = nom.module(joint)
+    N, J, fr = mod.gear_ratio, mod.rotor_inertia, mod.friction
+    S = fr.coulomb_velocity_scale * N
+    comp = Compliance(mod.harmonic_drive, N)
+    dyn = ChainDynamics(nom)
+    baseline = ls.free_space_baseline(cfg, t0 + duration + 1.0)
+    ((ref0, warm),) = ls.references(cfg, [t0])
+    op = ls.operating_point(cfg, joint, ref0)
+    _, s0, _ = ls.law_at(cfg, joint, gains, baseline, op, warm)
+    law = JointModuleLaw(cfg, joint, gains, baseline)
+    law.reference = copy.deepcopy(warm)
+    ls.set_law_state(law, s0)
+    plant_ref = copy.deepcopy(warm)
+
+    def f(x: list[float], t: float, u: float) -> list[float]:
+        r = plant_ref.at_lists(t)
+        qv, qdv = list(r.q_d), list(r.qdot_d)
+        qv[i], qdv[i] = x[0], x[1]
+        M, rest = dyn.row(i, qv, qdv, r.qddot_d)
+        tau_t = comp.simulator_torque(x[2] / N - x[0])
+        F = fr.link_viscous * x[1] + fr.link_coulomb * math.tanh(x[1] / fr.coulomb_velocity_scale)
+        qdd = (tau_t + r.J_phi[i] * r.f_d - rest - F) / M
+        thdd = (u - tau_t / N - fr.motor_viscous * x[3]
+                - fr.motor_coulomb * math.tanh(x[3] / S)) / J
+        return [x[1], qdd, x[3], thdd]
+
+    x = [op.q, op.qdot, N * (op.q + op.deflection), N * op.qdot]
+    n = round(duration / dt)
+    out = np.full((n, 2), np.nan)
+    h = dt / 2
+    for k in range(n):
+        t = t0 + k * dt
+        if not all(math.isfinite(v) for v in x):
+            break
+        out[k] = (x[0], x[2])
+        u = law.update(ModuleSample(stamp=t, motor_angle=x[2], link_angle=x[0]), dt).motor_torque
+        u += step
+        for m in range(2):
+            tt = t + m * h
+            k1 = f(x, tt, u)
+            k2 = f([a + h / 2 * b for a, b in zip(x, k1, strict=True)], tt + h / 2, u)
+            k3 = f([a + h / 2 * b for a, b in zip(x, k2, strict=True)], tt + h / 2, u)
+            k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], tt + h, u)
+            x = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+                 for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4, strict=True)]
+    return out
+
+
+def _pencil(y: np.ndarray, order: int) -> np.ndarray:
+    """Matrix-pencil fit of a sum of ``order`` damped exponentials to the samples ``y``: the
+    discrete poles (a generic fit, knowing nothing of the loop)."""
+    L = y.size // 2
+    Y = np.array([y[k:k + L + 1] for k in range(y.size - L)])
+    U, s, Vh = np.linalg.svd(Y[:, :-1], full_matrices=False)
+    U, s, Vh = U[:, :order], s[:order], Vh[:order]
+    return np.asarray(np.linalg.eigvals(np.diag(1.0 / s) @ U.T @ Y[:, 1:] @ Vh.T))
+
+
+@pytest.fixture(scope="module")
+def step_runs(config_a: tuple[Config, Gains]) -> dict[str, Any]:
+    cfg, g = config_a
+    duration = 0.3
+    base = _simulate(cfg, "joint1", g, T0, duration, 0.0)
+    stepped = _simulate(cfg, "joint1", g, T0, duration, 2e-3)
+    pred = ls.analyze_module(cfg, "joint1", g, variants=[("nominal", "free")],
+                             times=[T0, T0 + duration])[("nominal", "free")]
+    return {"base": base, "stepped": stepped, "pred": pred}
+
+
+def test_predicted_modes_match_a_simulated_step_response(step_runs: dict[str, Any]) -> None:
+    """The difference of a run with a 2 mN·m motor-torque step (0.2 N·m at the link, about 1 %
+    of the operating torque) and one without is the step response of the loop about its moving
+    operating point. A generic fit (10 damped exponentials, matrix pencil) of its link angle
+    over 0.3 s gives the poles it contains.
+
+    Tolerances. The least-damped mode (the transmission mode, ~81 Hz) is fast: over 0.3 s the
+    operating point hardly moves, so the fit must give the predicted frequency within 1 % and
+    damping within 5 % (measured: 0.01 % and 0.05 %). The dominant mode (largest |z|, ~0.85 Hz)
+    is slow: the window holds a quarter of its period, and along the task the predicted
+    frequency varies by ±10 % (0.72-0.88 Hz over the period), so it is compared with the
+    prediction at the window's two ends, within 10 % (frequency) and 15 % (damping) of their
+    range (measured: 3 % and 5 %).
+    """
+    dq = step_runs["stepped"][:, 0] - step_runs["base"][:, 0]
+    assert np.all(np.isfinite(dq))
+    T = 1e-3
+    fitted = [ls.Mode.of(complex(z), T) for z in _pencil(dq, 10) if z.imag > 1e-12]
+    fast = [m for m in fitted if 10.0 < m.frequency_hz < 300.0]
+    slow = [m for m in fitted if m.frequency_hz < 5.0]
+    pred = step_runs["pred"]
+    ld = pred.points[0].least_damped
+    assert ld is not None and 50.0 < ld.frequency_hz < 120.0
+    fit_ld = min(fast, key=lambda m: m.damping)
+    assert fit_ld.frequency_hz == pytest.approx(ld.frequency_hz, rel=0.01)
+    assert fit_ld.damping == pytest.approx(ld.damping, rel=0.05)
+    doms = [p.dominant for p in pred.points]
+    assert all(0.3 < d.frequency_hz < 2.0 for d in doms)
+    fit_dom = max(slow, key=lambda m: m.magnitude)
+    f_lo, f_hi = min(d.frequency_hz for d in doms), max(d.frequency_hz for d in doms)
+    z_lo, z_hi = min(d.damping for d in doms), max(d.damping for d in doms)
+    assert 0.9 * f_lo <= fit_dom.frequency_hz <= 1.1 * f_hi
+    assert 0.85 * z_lo <= fit_dom.damping <= 1.15 * z_hi
+
+
+def test_unstable_configuration_diverges_and_the_shipped_one_does_not(
+        config_a: tuple[Config, Gains], step_runs: dict[str, Any]) -> None:
+    """Without the inner loop's damping (``controller.transmission.damping: 0``; the schema
+    records that this diverged in the full simulation) the check finds the transmission mode
+    outside the unit circle; the same step then grows by orders of magnitude within 0.15 s,
+    while in the shipped configuration (spectral radius < 1) it settles."""
+    cfg, g = config_a
+    bad = cfg.with_overrides({"controller": {"transmission": {"damping": 0.0}}})
+    res = ls.analyze_module(bad, "joint1", g, variants=[("nominal", "free")], times=[T0],
+                            margins=False)[("nominal", "free")]
+    assert res.spectral_radius > 1.01
+    duration = 0.15
+    base = _simulate(bad, "joint1", g, T0, duration, 0.0)
+    stepped = _simulate(bad, "joint1", g, T0, duration, 2e-3)
+    N = cfg.nominal.module("joint1").gear_ratio
+    d = np.abs((stepped[:, 1] - base[:, 1]) / N - (stepped[:, 0] - base[:, 0]))
+    d = np.where(np.isfinite(d), d, np.inf)
+    early = float(np.max(d[:20]))
+    assert float(np.max(d[-20:])) > 100.0 * early        # diverges
+    ok = step_runs["pred"]
+    assert ok.spectral_radius < 1.0
+    s, b = step_runs["stepped"], step_runs["base"]
+    d_ok = np.abs((s[:, 1] - b[:, 1]) / N - (s[:, 0] - b[:, 0]))
+    assert float(np.max(d_ok[-50:])) < float(np.max(d_ok[:50]))   # settles
+
+
+# ----------------------------------------------------------------------------------------
+# (d) hdforce gains and the gains file
+
+
+def test_cli_gains_prints_the_loop_line_and_writes_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "g.yaml"
+    assert main(["gains", "--config", IDEAL_B, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    pattern = (r"^joint[12] loop: spectral radius (0\.\d+), gain margin [\d.]+ dB \(lower "
+               r"[^)]+ dB\), delay margin \d+ samples")
+    found = [float(m.group(1)) for m in re.finditer(pattern, text, re.M)]
+    assert len(found) == 2 and all(r < 1.0 for r in found)
+    g = load_gains(out, load_config(IDEAL_B))
+    assert set(g.loop) >= {"joint1", "joint2", "config_fingerprint"}
+    j1 = g.loop["joint1"]
+    assert j1["spectral_radius"] == pytest.approx(found[0], abs=5e-7)
+    assert isinstance(j1["delay_margin_samples"], int) and "dominant_mode" in j1
+    # joint2 is the module the joint_cosine constraint holds: it has the locked-link check.
+    assert "nominal_locked" in g.loop["joint2"]["variants"]
+    # A gains file without a loop section (older files, hdforce run's) loads as before.
+    old = tmp_path / "old.yaml"
+    save_gains(load_gains(out).__class__(**{**g.__dict__, "loop": {}}), old)
+    assert "loop" not in old.read_text()
+    assert load_gains(old, load_config(IDEAL_B)).loop == {}
