@@ -112,7 +112,7 @@ def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config,
                                                          ) -> None:
     cfg, g = config_a
     T = cfg.simulation.control_period
-    P, L, op, _ = ls.linearize(cfg, "joint1", g, T0)
+    _, L, op, _ = ls.linearize(cfg, "joint1", g, T0)
     nc = g.A_c.shape[0]
     # The LMI controller's own ZOH (eqs. 57-60 discretized): the x_c block.
     assert np.allclose(L.A[:nc, :nc], scipy.linalg.expm(g.A_c * T), rtol=1e-6, atol=1e-9)
