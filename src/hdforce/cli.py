@@ -120,9 +120,12 @@ def _with_loop(config: Any, g: Any) -> tuple[Any, list[str]]:
     lines: list[str] = []
     results: dict[str, dict[ls.Variant, ls.ModuleStability]] = {}
     errors: dict[str, str] = {}
+    times = ls.task_times(config)
+    baseline = ls.free_space_baseline(config, max(times) + 1.0)
     for joint in config.nominal.names:
         try:
-            results[joint] = ls.analyze_module(config, joint, g)
+            results[joint] = ls.analyze_module(config, joint, g, times=times,
+                                               baseline=baseline)
         except ValueError as exc:       # saturated or flagged at a point: not linear there
             errors[joint] = str(exc)
     section: dict[str, Any] = {"config_fingerprint": config.fingerprint(),

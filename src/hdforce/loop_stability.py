@@ -901,13 +901,17 @@ def linearize(config: Config, joint: str, gains: Gains, t: float, *,
 
 def analyze_module(config: Config, joint: str, gains: Gains, *,
                    variants: Sequence[Variant] = VARIANTS,
-                   times: Sequence[float] | None = None, margins: bool = True
+                   times: Sequence[float] | None = None, margins: bool = True,
+                   baseline: FreeSpaceBaseline | None = None
                    ) -> dict[Variant, ModuleStability]:
     """The loop of module ``joint`` at ``times`` (default :func:`task_times`: 8 points).
 
     The law is linearized once per point, at its own (nominal) operating point, and closed
     with each variant's plant. ``("nominal", "locked")`` is skipped for a module whose
-    constraint Jacobian column J_Φ,i is zero at every point (the constraint does not hold it).
+    constraint Jacobian column J_Φ,i is zero at every point (the constraint does not hold it),
+    ``("plant", ...)`` when the plant's parameters are the nominal ones (the same loop).
+    ``baseline`` (default :func:`free_space_baseline`, made here) is τ_free of the
+    constrained configurations; it must cover ``times``.
 
     Returns
     -------
@@ -917,11 +921,16 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     ts = list(times) if times is not None else task_times(config)
     dt = config.simulation.control_period
     constrained = make_constraint(config.constraint, config.nominal).active
-    baseline = free_space_baseline(config, max(ts) + 1.0) if constrained else None
+    if constrained and baseline is None:
+        baseline = free_space_baseline(config, max(ts) + 1.0)
+    if not constrained:
+        baseline = None
     i = config.nominal.index(joint)
     walked = references(config, ts)
     held = constrained and any(abs(float(r.J_phi[i])) > 1e-9 for r, _ in walked)
-    todo = [v for v in variants if v[1] == "free" or held]
+    same_plant = config.plant == config.nominal
+    todo = [v for v in variants if (v[1] == "free" or held)
+            and not (v[0] == "plant" and same_plant)]
     points: dict[Variant, list[PointStability]] = {v: [] for v in todo}
     for ref, warm in walked:
         L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
@@ -939,7 +948,11 @@ def analyze(config: Config, gains: Gains, *, variants: Sequence[Variant] = VARIA
             times: Sequence[float] | None = None
             ) -> dict[str, dict[Variant, ModuleStability]]:
     """:func:`analyze_module` for every module of ``config``, by name."""
-    return {j: analyze_module(config, j, gains, variants=variants, times=times)
+    ts = list(times) if times is not None else task_times(config)
+    baseline = free_space_baseline(config, max(ts) + 1.0) \
+        if make_constraint(config.constraint, config.nominal).active else None
+    return {j: analyze_module(config, j, gains, variants=variants, times=ts,
+                              baseline=baseline)
             for j in config.nominal.names}
 
 
