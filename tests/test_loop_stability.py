@@ -112,8 +112,21 @@ def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config,
                                                          ) -> None:
     cfg, g = config_a
     T = cfg.simulation.control_period
-    _, L, op, _ = ls.linearize(cfg, "joint1", g, T0)
+    P, L, op, steps = ls.linearize(cfg, "joint1", g, T0)
     nc = g.A_c.shape[0]
+    # The hidden modes: z = 1 (∫e and z_τ redundant: the eigenvector is theirs and x_c's),
+    # z = 0 (τ_prev, unused in "consistent" mode), one observer-error pair; all else visible.
+    vis, hid = ls.modes(P, L, steps)
+    assert sorted(round(abs(z), 4) for z in hid) == [0.0, 0.517, 0.517, 1.0]
+    assert max(abs(z) for z in vis) < 1.0
+    M = ls.closed_loop(P, L)
+    w, V = np.linalg.eig(M)
+    v = np.real(V[:, int(np.argmin(np.abs(w - 1.0)))]) / np.concatenate([[1e-7, 1e-6, 1e-5, 1e-4],
+                                                                        steps])
+    v /= np.max(np.abs(v))
+    assert np.max(np.abs(v[:4])) < 1e-6                    # no plant part
+    assert abs(v[4 + nc]) > 1e-3 and abs(v[4 + nc + 1]) > 1e-3   # ∫e and z_τ
+    assert np.max(np.abs(v[4 + nc + 2:])) < 1e-6           # no observer, no τ_prev part
     # The LMI controller's own ZOH (eqs. 57-60 discretized): the x_c block.
     assert np.allclose(L.A[:nc, :nc], scipy.linalg.expm(g.A_c * T), rtol=1e-6, atol=1e-9)
     # ∫e: e_int+ = e_int + T (q - q_d).

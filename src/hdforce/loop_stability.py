@@ -54,13 +54,23 @@ LTI loop: the task moves at 1 rad/s, the loop's modes are 1-100 Hz), the saturat
 inactive at each point: an error otherwise), a calibrated hysteresis element's state (none
 in the shipped configurations).
 
-Hidden mode. The position integral ∫e and the force integral z_τ drive one actuator: at rest
-(plant at the operating point, ``e = e_τ = 0``) any split of the command between the two
-integrals is an equilibrium, so the closed loop has an eigenvalue at exactly z = 1 whose
-eigenvector has no plant component and no command. It is a redundancy of the law's state
-that neither the plant nor the command ever sees; it is reported (``hidden``) and left out
-of the spectral radius, which is taken over the modes visible in the plant state or the
-command (test: the eigenvector's plant and command part, in the finite-difference scales).
+Hidden modes. Some modes of the linearized loop have an eigenvector with no plant part and no
+command: the plant and the command never see them, whatever the gain or the delay on the
+command. They are reported (``hidden``) and left out of the spectral radius, which is taken
+over the modes visible in the plant state or the command (test: that part of the eigenvector,
+every state measured in its finite-difference step, is below ``HIDDEN_TOLERANCE`` of the
+whole). In the shipped realistic configurations there are three: z = 1 exactly, because the position
+integral ∫e and the force integral z_τ drive one actuator, so that at rest (plant at the
+operating point, ``e = e_τ = 0``) any split of the command between the two integrals is an
+equilibrium (a redundancy of the law's state, not a motion); z = 0, τ_prev, which eq. 14 reads
+only in ``command`` mode; and |z| = 0.517, a combination of the two velocity observers' error
+modes (both 150 Hz, ζ = 0.7) that cancels in the command. In the ideal configurations, whose
+encoders publish velocities, the observers run but are not used: all four of their modes are
+hidden.
+
+Note on C_f: in eqs. 9-13 C_f is the flexspline's softening coefficient (1/N·m), not a
+damping; it enters here through K_s. The nominal drive has no damping; the plant's
+``transmission.damping`` is ``c_t`` of the ``plant`` check.
 
 Figures: spectral radius (max over the points), the dominant mode (the visible eigenvalue
 of largest modulus) and the least-damped oscillatory mode (frequency = damped frequency
