@@ -243,11 +243,12 @@ def test_predicted_modes_match_a_simulated_step_response(step_runs: dict[str, An
 
     Tolerances. The least-damped mode (the transmission mode, ~81 Hz) is fast: over 0.3 s the
     operating point hardly moves, so the fit must give the predicted frequency within 1 % and
-    damping within 5 % (measured: 81.227 Hz, ζ 0.2628 against 81.225 Hz, ζ 0.2629). The dominant mode (largest |z|, ~0.85 Hz)
-    is slow: the window holds a quarter of its period, and along the task the predicted
-    frequency varies by ±10 % (0.72-0.88 Hz over the period), so it is compared with the
-    prediction at the window's two ends, within 10 % (frequency) and 15 % (damping) of their
-    range (measured: 0.869 Hz against 0.843-0.861 Hz, ζ 0.396 against 0.425-0.429).
+    damping within 5 % (measured: 81.227 Hz, ζ 0.2628 against 81.225 Hz, ζ 0.2629). The
+    dominant mode (largest |z|, ~0.85 Hz) is slow: the window holds a quarter of its period,
+    and along the task its predicted frequency varies by ±10 % (0.72-0.88 Hz over the
+    period), so it is compared with the predictions at the window's two ends, within 10 %
+    (frequency) and 15 % (damping) of their range (measured: 0.869 Hz against 0.843-0.861 Hz,
+    ζ 0.396 against 0.425-0.429).
     """
     dq = step_runs["stepped"][:, 0] - step_runs["base"][:, 0]
     assert np.all(np.isfinite(dq))
