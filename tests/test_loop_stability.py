@@ -12,6 +12,7 @@ gains file without them still loads.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import re
 import warnings
@@ -80,7 +81,7 @@ def test_zero_order_hold_and_loop_match_python_control_and_a_closed_form() -> No
 
 
 def test_gain_and_delay_margins_match_python_control() -> None:
-    m, kp, kd, T = 2.0, 400.0, 40.0, 1e-3
+    m, kp, kd, T = 2.0, 20000.0, 400.0, 1e-3
     plant, law = _mass_pd(m, kp, kd, T)
     P = control.c2d(control.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0 / m]], [[1.0, 0.0]], 0),
                     T, "zoh")
@@ -93,12 +94,12 @@ def test_gain_and_delay_margins_match_python_control() -> None:
     assert math.isinf(low) and low < 0          # a mass under PD: stable down to gain 0+
     # Delay margin: the largest d whose poles (python-control) are all inside the circle.
     d_ref = -1
-    for d in range(0, 60):
+    for d in range(0, 20):
         z_delay = control.tf([1.0], [1.0] + [0.0] * d, T)
         if max(abs(control.poles(control.feedback(P, z_delay * Lc, sign=1)))) >= 1.0:
             break
         d_ref = d
-    assert 0 < d_ref < 59
+    assert 0 < d_ref < 19
     assert ls.delay_margin(plant, law, []) == d_ref
 
 
@@ -319,6 +320,6 @@ def test_cli_gains_prints_the_loop_line_and_writes_it(
     assert "nominal_locked" in g.loop["joint2"]["variants"]
     # A gains file without a loop section (older files, hdforce run's) loads as before.
     old = tmp_path / "old.yaml"
-    save_gains(load_gains(out).__class__(**{**g.__dict__, "loop": {}}), old)
+    save_gains(dataclasses.replace(g, loop={}), old)
     assert "loop" not in old.read_text()
     assert load_gains(old, load_config(IDEAL_B)).loop == {}
