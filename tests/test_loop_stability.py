@@ -282,7 +282,7 @@ def test_unstable_configuration_diverges_and_the_shipped_one_does_not(
     bad = cfg.with_overrides({"controller": {"transmission": {"damping": 0.0}}})
     res = ls.analyze_module(bad, "joint1", g, variants=[("nominal", "free")], times=[T0],
                             margins=False)[("nominal", "free")]
-    assert res.spectral_radius > 1.01
+    assert res.spectral_radius > 1.01 and not res.stable and "(UNSTABLE)" in res.summary()
     duration = 0.15
     base = _simulate(bad, "joint1", g, T0, duration, 0.0)
     stepped = _simulate(bad, "joint1", g, T0, duration, 2e-3)

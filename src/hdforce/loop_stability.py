@@ -300,14 +300,19 @@ class ModuleStability:
         return self.worst.spectral_radius
 
     @property
+    def stable(self) -> bool:
+        """Spectral radius < 1 at every point."""
+        return self.spectral_radius < 1.0
+
+    @property
     def gain_margin_db(self) -> float:
-        """Min over the points (dB)."""
-        return min(p.gain_margin_db for p in self.points)
+        """Min over the points (dB); nan when a point is unstable."""
+        return min(p.gain_margin_db for p in self.points) if self.stable else math.nan
 
     @property
     def gain_margin_low_db(self) -> float:
-        """Max over the points (dB): the largest of the lower limits."""
-        return max(p.gain_margin_low_db for p in self.points)
+        """Max over the points (dB), the largest of the lower limits; nan when unstable."""
+        return max(p.gain_margin_low_db for p in self.points) if self.stable else math.nan
 
     @property
     def delay_margin(self) -> int:
@@ -323,7 +328,8 @@ class ModuleStability:
     def summary(self) -> str:
         """The ``loop: ...`` line of ``hdforce gains``."""
         d = self.worst.dominant
-        text = (f"loop: spectral radius {self.spectral_radius:.6f}, gain margin "
+        mark = "" if self.stable else " (UNSTABLE)"
+        text = (f"loop: spectral radius {self.spectral_radius:.6f}{mark}, gain margin "
                 f"{_db(self.gain_margin_db)} dB (lower {_db(self.gain_margin_low_db)} dB), "
                 f"delay margin {_samples(self.delay_margin)} samples; dominant mode "
                 f"{d.frequency_hz:.3g} Hz, damping {d.damping:.3g}")
