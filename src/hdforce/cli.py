@@ -22,9 +22,13 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from hdforce.errors import HdforceError, first_line
+
+if TYPE_CHECKING:       # only the chosen subcommand's modules are imported at run time
+    from hdforce.config import Config
+    from hdforce.gains import Gains
 
 
 class Subcommand(Protocol):
@@ -111,8 +115,9 @@ class _GainsCommand:
         return 0
 
 
-def _with_loop(config: Any, g: Any) -> tuple[Any, list[str]]:
-    """``g`` with its ``loop`` section for ``config``, and the lines to print."""
+def _with_loop(config: Config, g: Gains) -> tuple[Gains, list[str]]:
+    """``g`` with its ``loop`` section for ``config`` (:mod:`hdforce.loop_stability`), and
+    the lines to print: one per module and check."""
     import dataclasses
 
     from hdforce import loop_stability as ls
