@@ -627,10 +627,12 @@ def copy_law(law: JointModuleLaw) -> JointModuleLaw:
     """A deep copy of ``law`` that shares its read-only parts (configuration, gains,
     baseline, nominal model, constraint, the RBF compensator once frozen by :func:`law_at`):
     every state it updates is its own."""
-    ref = law.reference
-    shared: list[object] = [law.config, law.gains, law.baseline, law.nominal, law.constraint,
-                            ref.constraint, ref.task, ref.signals, law.rbf.params,
-                            law.estimator.compliance, law.rbf]
+    # Looked up by name with a default: a part that is renamed is then copied, not shared
+    # (slower, never wrong), except the RBF compensator, which law_at freezes.
+    parts = [(law, "config"), (law, "gains"), (law, "baseline"), (law, "nominal"),
+             (law, "constraint"), (law.reference, "constraint"), (law.reference, "task"),
+             (law.reference, "signals"), (law.rbf, "params"), (law.estimator, "compliance")]
+    shared: list[object] = [getattr(o, name, None) for o, name in parts] + [law.rbf]
     memo: dict[int, Any] = {id(o): o for o in shared if o is not None}
     return copy.deepcopy(law, memo)
 
