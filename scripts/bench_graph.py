@@ -7,24 +7,31 @@ Prints, in one run:
   module node per module) across processes and in one process, with the monitor recording every
   topic (as ``hdforce run`` does);
 * the bare rclpy ping-pong rate between two processes on this machine (a JointState answered
-  by a JointState, SingleThreadedExecutor on both sides): the floor a lockstep cycle through DDS
-  is compared against.
+  by a JointState, the project's executor on both sides, ``hdforce.ros_common.make_executor``):
+  the floor a lockstep cycle through DDS is compared against;
+* the CPU time per control cycle of every process of each lockstep run (``/proc``, startup
+  excluded: ``loop.cpu_us_per_cycle`` of ``metrics.json``).
+
+``--json`` prints one JSON object instead. ``HDFORCE_EXECUTOR=single`` runs everything
+(nodes and ping-pong) on rclpy's ``SingleThreadedExecutor`` for comparison.
 
 Every process runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a private
 ``ROS_DOMAIN_ID``.
 
-    python scripts/bench_graph.py [--duration 3] [--pings 3000]
+    python scripts/bench_graph.py [--duration 3] [--pings 3000] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 40))
@@ -35,17 +42,16 @@ if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
 def pong() -> int:
     """Child: answer every /bench/ping with /bench/pong carrying the same stamp."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from hdforce.ros_common import CONTROL_QOS
+    from hdforce.ros_common import CONTROL_QOS, make_executor
 
     rclpy.init()
     node = Node("bench_pong")
     pub = node.create_publisher(JointState, "/bench/pong", CONTROL_QOS)
     node.create_subscription(JointState, "/bench/ping", pub.publish, CONTROL_QOS)
-    ex = SingleThreadedExecutor()
+    ex = make_executor()
     ex.add_node(node)
     deadline = time.monotonic() + 120.0
     from rclpy.executors import ExternalShutdownException
@@ -62,11 +68,10 @@ def ping_pong(count: int) -> tuple[float, float]:
     """(round trips per second, median round trip in µs) against a pong in another process."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from hdforce.ros_common import CONTROL_QOS, joint_state
+    from hdforce.ros_common import CONTROL_QOS, joint_state, make_executor
 
     child = subprocess.Popen([sys.executable, __file__, "--pong"], env=dict(os.environ))
     ctx = Context()
@@ -76,7 +81,7 @@ def ping_pong(count: int) -> tuple[float, float]:
     node.create_subscription(JointState, "/bench/pong",
                              lambda m: got.append(m.header.stamp.nanosec), CONTROL_QOS)
     pub = node.create_publisher(JointState, "/bench/ping", CONTROL_QOS)
-    ex = SingleThreadedExecutor(context=ctx)
+    ex = make_executor(ctx)
     ex.add_node(node)
     try:
         deadline = time.monotonic() + 30.0
@@ -106,14 +111,15 @@ def ping_pong(count: int) -> tuple[float, float]:
     return count / total, 1e6 * rtts[len(rtts) // 2]
 
 
-def lockstep_rtf(duration: float, in_process: bool) -> tuple[float, int, int]:
-    """(real-time factor, cycles, missed commands) of a constrained config-a run."""
+def lockstep(duration: float, in_process: bool) -> dict[str, Any]:
+    """The ``loop`` figures of a constrained config-a run with its bag recorded."""
     from hdforce.config import load_config
     from hdforce.controller_gains import gains_for
     from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
-    cfg = load_config(ROOT / "config" / "config_a.yaml")
+    cfg = load_config(ROOT / "config" / "config_a.yaml").with_overrides(
+        {"simulation": {"command_timeout": 30.0}})     # a loaded machine must not brake it
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["HDFORCE_CACHE_DIR"] = tmp
         gains = Path(tmp) / "gains.yaml"
@@ -123,27 +129,48 @@ def lockstep_rtf(duration: float, in_process: bool) -> tuple[float, int, int]:
         r = run_graph(RunOptions(config=cfg, duration=duration, in_process=in_process,
                                  gains_file=gains, baseline_file=baseline,
                                  bag_path=Path(tmp) / "bag", progress=False))
-    return r.loop["real_time_factor"], r.loop["cycles"], r.loop["missed_commands"]
+    return dict(r.loop)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=3.0, help="simulated seconds per run")
     p.add_argument("--pings", type=int, default=3000)
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object (the figures below) instead of text")
     p.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.pong:
         return pong()
-    print(f"load average before: {os.getloadavg()[0]:.2f}")
+    say = (lambda s: None) if args.json else print
+    executor = os.environ.get("HDFORCE_EXECUTOR", "events")
+    out: dict[str, Any] = {"executor": executor, "duration_s": args.duration,
+                           "load_average_before": round(os.getloadavg()[0], 2)}
+    say(f"load average before: {out['load_average_before']:.2f}; executor: {executor}")
     rate, median = ping_pong(args.pings)
-    print(f"bare rclpy ping-pong, 2 processes: {rate:,.0f} round trips/s "
-          f"(median round trip {median:.0f} µs)")
+    out["pingpong_round_trips_per_s"] = round(rate, 1)
+    out["pingpong_median_round_trip_us"] = round(median, 1)
+    say(f"bare rclpy ping-pong, 2 processes: {rate:,.0f} round trips/s "
+        f"(median round trip {median:.0f} µs)")
     for in_process in (False, True):
-        rtf, cycles, missed = lockstep_rtf(args.duration, in_process)
+        loop = lockstep(args.duration, in_process)
+        rtf = float(loop["real_time_factor"])
+        cycles_per_s = rtf / 0.001
+        key = "lockstep_in_process" if in_process else "lockstep"
+        out[f"{key}_cycles_per_s"] = round(cycles_per_s, 1)
+        out[f"{key}_missed_commands"] = loop["missed_commands"]
+        out[f"{key}_cpu_us_per_cycle"] = loop.get("cpu_us_per_cycle", {})
         where = "one process, one executor" if in_process else "one process per node"
-        print(f"lockstep config a, {where}: real-time factor {rtf:.3f} "
-              f"({rtf * 1000:,.0f} control cycles/s; {cycles} cycles, {missed} missed)")
-    print(f"load average after: {os.getloadavg()[0]:.2f}")
+        say(f"lockstep config a, {where}: real-time factor {rtf:.3f} "
+            f"({cycles_per_s:,.0f} control cycles/s; {loop['cycles']} cycles, "
+            f"{loop['missed_commands']} missed); CPU per cycle (µs): "
+            + ", ".join(f"{k} {v:.0f}" for k, v in out[f"{key}_cpu_us_per_cycle"].items()))
+    out["lockstep_over_pingpong"] = round(out["lockstep_cycles_per_s"] / rate, 3)
+    say(f"lockstep across processes / ping-pong: {out['lockstep_over_pingpong']:.3f}")
+    out["load_average_after"] = round(os.getloadavg()[0], 2)
+    say(f"load average after: {out['load_average_after']:.2f}")
+    if args.json:
+        print(json.dumps(out))
     return 0
 
 

@@ -117,6 +117,10 @@ def test_graph_across_processes_is_decentralized_and_tracks(tmp_path: Path) -> N
         assert own <= seen.get(j, set()), (j, seen.get(j), sorted(nodes))
         assert seen[j] - own <= allowed_extra, (j, seen[j])
     assert np.isfinite(m["loop"]["real_time_factor"])
+    cpu = m["loop"]["cpu_us_per_cycle"]
+    print(f"CPU per control cycle (µs): {cpu}")
+    assert set(cpu) == {"runner", "sim_bridge", *cfg.joint_names}, cpu
+    assert all(v > 0 for v in cpu.values()), cpu
 
 
 def test_a_child_that_dies_ends_the_run_with_one_line(tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from hdforce.errors import HdforceError, first_line
-from hdforce.ros_common import ensure_local_discovery
+from hdforce.ros_common import ensure_local_discovery, make_executor
 
 
 class _Parser(argparse.ArgumentParser):
@@ -61,7 +61,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ensure_local_discovery()
     import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
 
@@ -99,7 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.link_key_file:
             params["link_key_file"] = args.link_key_file
         node = SimBridgeNode(config, constrained=not args.free_space, **params)
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         executor.add_node(node)
         while not stop["requested"] and not node.finished and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

@@ -84,9 +84,8 @@ class _RecordCommand:
                        help="topics to record (default: every topic of the graph)")
 
     def run(self, args: argparse.Namespace) -> int:
-        from rclpy.executors import SingleThreadedExecutor
-
         from hdforce.nodes.recorder import Recorder, run_topic_type, run_topics
+        from hdforce.ros_common import make_executor
 
         out = Path(args.out)
         if out.exists():
@@ -118,7 +117,7 @@ class _RecordCommand:
             rec = Recorder(out, args.storage, typed, wanted=wanted,
                            discover_all=not args.topics, context=ros.ctx,
                            flush_interval=args.flush_interval)
-            executor = SingleThreadedExecutor(context=ros.ctx)
+            executor = make_executor(ros.ctx)
             executor.add_node(rec)
             print(f"recording to {out} ({args.storage}); Ctrl-C to stop", flush=True)
             t_end = math.inf if args.duration is None else time.monotonic() + args.duration

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
+from typing import Any
 
 from builtin_interfaces.msg import Time
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
@@ -100,6 +101,28 @@ GROUND_TRUTH_TOPICS: tuple[str, ...] = (
     CONSTRAINT_FORCE_TOPIC, CONTACT_FORCE_TOPIC, END_EFFECTOR_TOPIC, STATUS_TOPIC)
 
 NS_PER_S = 1_000_000_000
+
+
+def make_executor(context: Any = None) -> Any:
+    """The executor every hdforce process spins: rclpy's events executor (``spin_once`` only).
+
+    ``rclpy.experimental.EventsExecutor`` dispatches each message from a queue filled by the
+    middleware's callbacks instead of rebuilding a wait set of every entity on each
+    ``spin_once`` as ``SingleThreadedExecutor`` does. Its ``spin()`` is broken in this build
+    (busy when idle, deaf to signals; docs/design.md §4), so callers loop on
+    ``spin_once(timeout_sec=...)``. ``HDFORCE_EXECUTOR=single`` selects the
+    ``SingleThreadedExecutor`` instead (for comparisons: ``scripts/bench_graph.py``).
+    Measured in this build: the events executor fails ("null argument to internal routine") on
+    a subscription callback that takes the message info, so every callback takes the message
+    only (the recorder reads the info of what it drains itself).
+    """
+    if os.environ.get("HDFORCE_EXECUTOR", "events") == "single":
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor(context=context)
+    from rclpy.experimental import EventsExecutor  # type: ignore[attr-defined]
+
+    return EventsExecutor(context=context)
 
 
 def ensure_local_discovery() -> None:

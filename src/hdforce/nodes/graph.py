@@ -199,6 +199,54 @@ class FaultLog:
         return out
 
 
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (``/proc``); None when it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    # after "pid (comm)": state is field 3, utime and stime are fields 14 and 15 (proc(5))
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuMeter:
+    """CPU time per control cycle of every process of a run, from the first cycle to the last.
+
+    :meth:`sample` is called at every bookkeeping pass of the run loop with the latest clock
+    stamp; each process's figure is its CPU time between the first sample that saw the clock
+    running and its own last sample, over the control cycles in between (the startup, i.e.
+    imports and discovery, is left out). ``runner`` is this process (the run monitor and, in
+    one process, every node).
+    """
+
+    def __init__(self) -> None:
+        self.first: dict[str, tuple[int, float]] = {}
+        self.last: dict[str, tuple[int, float]] = {}
+
+    def sample(self, clock_ns: int, children: list[tuple[str, Any]]) -> None:
+        if clock_ns < 0:
+            return
+        now = [("runner", time.process_time())]
+        for name, proc in children:
+            c = process_cpu_seconds(proc.pid) if proc.poll() is None else None
+            if c is not None:
+                now.append((name, c))
+        for name, c in now:
+            self.first.setdefault(name, (clock_ns, c))
+            self.last[name] = (clock_ns, c)
+
+    def per_cycle(self, period: float) -> dict[str, float]:
+        """µs of CPU per control cycle per process (processes seen over ≥ 100 cycles)."""
+        out = {}
+        for name, (ns0, c0) in self.first.items():
+            ns1, c1 = self.last[name]
+            cycles = (ns1 - ns0) / NS_PER_S / period
+            if cycles >= 100:
+                out[name] = round(1e6 * (c1 - c0) / cycles, 1)
+        return out
+
+
 def parse_brakes(status: dict[str, str]) -> list[dict[str, Any]]:
     """The bridge's brakes from its ``/sim/status`` values (key ``faults``, JSON)."""
     import json
@@ -342,13 +390,18 @@ def _netns_worker(opts: RunOptions, conn: Any) -> None:
         conn.close()
 
 
+#: Wall seconds between two checks of the children and the schedule (kills, cuts, rejoins)
+#: during a run.
+BOOKKEEPING_PERIOD = 0.01
+
+
 def _run_graph(opts: RunOptions) -> RunResult:
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     from hdforce.nodes.run_monitor import RunMonitor, run_custom_data
+    from hdforce.ros_common import make_executor
 
     ensure_local_discovery()
     config = opts.config
@@ -366,7 +419,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
     monitor = None
     bridge = None
     modules: list[Any] = []
-    executor = SingleThreadedExecutor(context=ctx)
+    executor = make_executor(ctx)
     wall0 = time.monotonic()
     fault_log = FaultLog()
     injected: set[str] = set()
@@ -470,10 +523,12 @@ def _run_graph(opts: RunOptions) -> RunResult:
         if pending_cuts and (opts.netns is None or set(pending_cuts) - set(names)):
             raise RunError("cut_link_at: needs netns and joint names")
         dead: set[str] = set()
+        cpu = CpuMeter()
         while not finished():
             if interrupted["flag"]:
                 raise RunError("interrupted")
             sim_t = max(0, monitor.last_clock_ns) / NS_PER_S
+            cpu.sample(monitor.last_clock_ns, children)
             for name, proc in children:
                 if name in pending_kills and sim_t >= pending_kills[name]:
                     del pending_kills[name]
@@ -499,7 +554,12 @@ def _run_graph(opts: RunOptions) -> RunResult:
                           f"t = {sim_t:.3f} s; the bridge brakes it and the run goes on",
                           file=sys.stderr)
             rejoin.step(sim_t, children, dead)
+            # The bookkeeping above (a waitpid per child) runs every BOOKKEEPING_PERIOD;
+            # in between, every message is dispatched (one per spin_once).
+            book = time.monotonic() + BOOKKEEPING_PERIOD
             executor.spin_once(timeout_sec=0.05)
+            while time.monotonic() < book and not interrupted["flag"]:
+                executor.spin_once(timeout_sec=0.01)
             if opts.probe is not None:
                 opts.probe(monitor)
             progress.update(max(0, monitor.last_clock_ns) / NS_PER_S)
@@ -532,6 +592,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
             "real_time_factor": sim_span / span if span and span > 0 else math.nan,
             "missed_commands": missed,
             "wall_time_s": time.monotonic() - wall0,
+            "cpu_us_per_cycle": cpu.per_cycle(config.simulation.control_period),
             "bridge_counters": status,
         }
         brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)

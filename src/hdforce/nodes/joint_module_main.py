@@ -26,14 +26,13 @@ from types import FrameType
 
 def main(argv: list[str] | None = None) -> int:
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.logging import LoggingSeverity  # type: ignore[attr-defined]
     from rclpy.signals import SignalHandlerOptions
 
     from hdforce.errors import first_line
     from hdforce.nodes.joint_module import JointModuleNode
-    from hdforce.ros_common import ensure_local_discovery
+    from hdforce.ros_common import ensure_local_discovery, make_executor
 
     args_in = sys.argv[1:] if argv is None else argv
     ros_args: list[str] = []
@@ -107,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"hdforce-joint-module: {node.last_error}", file=sys.stderr)
                 return 2
             node.trigger_activate()
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         executor.add_node(node)
         while not stop["flag"] and rclpy.ok():  # type: ignore[attr-defined]
             executor.spin_once(timeout_sec=0.1)

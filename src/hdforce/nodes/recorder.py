@@ -284,25 +284,28 @@ class Recorder(Node):  # type: ignore[misc]
 
     # -- messages
 
-    def _callback(self, topic: str, cls: Any) -> Callable[[bytes, Any], None]:
-        def callback(data: bytes, info: Any) -> None:
-            # The executor hands over one message per wake-up and subscription; take what
-            # else is queued right here (~6 us a take, against ~100 us an executor round).
-            self._on_raw(topic, data, info)
+    def _callback(self, topic: str, cls: Any) -> Callable[[bytes], None]:
+        def callback(data: bytes) -> None:
+            # A one-argument callback: the events executor (hdforce.ros_common.make_executor)
+            # fails on callbacks that take the message info. The executor hands over one
+            # message per wake-up and subscription; take what else is queued right here
+            # (~6 us a take, against ~100 us an executor round), with its info.
+            self._on_raw(topic, data, time.time_ns())
             handle = self._subs[topic].handle
             while True:
                 with handle:
                     taken = handle.take_message(cls, True)
                 if taken is None:
                     return
-                self._on_raw(topic, taken[0], taken[1])
+                self._on_raw(topic, taken[0], received_ns(taken[1]))
         return callback
 
-    def _on_raw(self, topic: str, data: bytes, info: Any) -> None:
-        try:
-            now = int(info["received_timestamp"]) or time.time_ns()
-        except (TypeError, KeyError, ValueError):
-            now = time.time_ns()
+    def _on_raw(self, topic: str, data: bytes, now: int) -> None:
+        # Log times increase in the order messages are written: the executor's message is
+        # stamped on arrival in the callback, the ones drained after it by their reception
+        # time, which can be earlier.
+        if self.last_ns is not None and now <= self.last_ns:
+            now = self.last_ns + 1
         if self.writer is not None:
             self.writer.write(topic, data, now)
         self.messages += 1
@@ -325,6 +328,14 @@ class Recorder(Node):  # type: ignore[misc]
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+
+
+def received_ns(info: Any) -> int:
+    """The reception time (ns since the epoch) of a message info; the wall clock without one."""
+    try:
+        return int(info["received_timestamp"]) or time.time_ns()
+    except (TypeError, KeyError, ValueError):
+        return time.time_ns()
 
 
 def spin_recorder(recorder: Recorder, executor: Any, stop: Callable[[], bool],
