@@ -21,7 +21,7 @@ import pytest
 
 from hdforce.config import Config, load_config
 
-DURATION = 3.0
+DURATION = 4.0
 KILL, RESTART, ENABLE = 0.6, 0.8, 1.2
 
 
