@@ -22,9 +22,10 @@ Both realize the link torque ``u`` through the same inner transmission loop:
 ``τ_m = [u + K_T (u - τ̂) - D δ̇] / N + J_m N a``, saturated at the motor's limit.
 
 Nominal model: ``f̂ = f_0 + W_fᵀΦ_f``, ``ĝ = g_0 · ĝ_rbf`` where ``g_0 = 1/M_i0`` and
-``f_0 = -(bias_i + F_i0(q̇_i)) / M_i0`` come from the module's nominal parameters evaluated along
-the *references* of the other modules (every module knows the task; it never sees another
-module's measurement), see :class:`LocalNominalModel`.
+``f_0 = -(bias_i + F_i0(q̇_i)) / M_i0`` come from the module's nominal parameters:
+``controller.model: chain`` evaluates its row of the chain model along the *references* of the
+other modules (every module knows the task; it never sees another module's measurement),
+``local`` its own link about its own axis only, see :class:`LocalNominalModel`.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from hdforce.dynamics import ChainDynamics
 from hdforce.estimator import TorqueEstimator
 from hdforce.gains import Gains
 from hdforce.rbf import RbfCompensator
+from hdforce.rbf_centers import module_rbf_params
 from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
 from hdforce.velocity_observer import VelocityObserver
 
@@ -150,11 +152,27 @@ class ModuleCommand:
 
 
 class LocalNominalModel:
-    """Nominal rigid-link terms of one module (eqs. 20-21) along the task.
+    """Nominal rigid-link terms of one module (eqs. 20-21): ``controller.model``.
 
-    The module evaluates the nominal chain model with its own measured angle and velocity and
-    the other modules at their references (which every module computes from the
-    configuration): ``M_i0 = M_ii``, ``bias_i = [C q̇ + G]_i + Σ_{j≠i} M_ij q̈_d,j``.
+    ``chain`` (default)
+        The module evaluates its row of the nominal chain model with its own measured angle
+        and velocity and the other modules at their references (which every module computes
+        from the configuration): ``M_i0 = M_ii(q̃)``,
+        ``bias_i = [C(q̃, q̃̇) q̃̇ + G(q̃)]_i + Σ_{j≠i} M_ij(q̃) q̈_d,j`` with ``q̃ = q_d`` except
+        ``q̃_i = q_i`` (and the same for the velocities).
+    ``local``
+        The paper's decentralized model: the module knows only its own module's data, its
+        own link (mass m_i, centre of mass c_i, inertia I_i about the centre of mass) rotating
+        about its own axis: ``M_i0 = I_i + m_i c_i²`` (constant), ``C_i0 = 0`` (one body about
+        a fixed axis has no velocity product) and the gravity torque of its own link,
+        ``G_i0 = -m_i c_i (g_y cos q_i - g_x sin q_i)``, **only when its angle is the link's
+        absolute angle** (a base-mounted module, or the first module, whose base is the world).
+        A serial module further out does not know its link's absolute orientation (it depends
+        on the other joints): its own link's gravity is then left out (G_i0 = 0), like the
+        other links, their motion and the outboard links' gravity: coupling, for f̂, ĝ, ĥ and
+        ω̂. (Evaluating it at θ = q_i instead would be a wrong model of arbitrary sign.)
+
+    In both the module's own link friction ``F_i0(q̇_i)`` (viscous + Coulomb) is added.
 
     Parameters
     ----------
@@ -164,11 +182,19 @@ class LocalNominalModel:
 
     def __init__(self, config: Config, joint: str) -> None:
         self.index = config.nominal.index(joint)
+        self.model = config.controller.model
         self.dynamics = ChainDynamics(config.nominal)
         mod = config.nominal.module(joint)
         self.viscous = mod.friction.link_viscous
         self.coulomb = mod.friction.link_coulomb
         self.v_scale = mod.friction.coulomb_velocity_scale
+        link = mod.link
+        self.own_inertia = link.inertia + link.mass * link.com * link.com
+        #: True when the module's angle is its link's absolute angle (its own gravity is known)
+        self.absolute = self.index == 0 or mod.mounting == "base"
+        self.own_moment = link.mass * link.com if self.absolute else 0.0
+        self._gx = float(config.nominal.gravity[0])
+        self._gy = float(config.nominal.gravity[1])
         n = self.dynamics.n
         self._q = [0.0] * n
         self._qd = [0.0] * n
@@ -177,8 +203,16 @@ class LocalNominalModel:
               ) -> tuple[float, float]:
         """(M_i0 in kg·m², nominal torque demand bias_i + F_i0 in N·m) at this state.
 
-        ``ref`` is :meth:`TaskReference.at` (arrays) or :meth:`TaskReference.at_lists`.
+        ``ref`` is :meth:`TaskReference.at` (arrays) or :meth:`TaskReference.at_lists`
+        (``local`` does not use it).
         """
+        friction = self.viscous * qdot_i + self.coulomb * math.tanh(qdot_i / self.v_scale)
+        if self.model == "local":
+            gravity = 0.0
+            if self.own_moment:
+                gravity = -self.own_moment * (self._gy * math.cos(q_i)
+                                              - self._gx * math.sin(q_i))
+            return self.own_inertia, gravity + friction
         i = self.index
         qv = self._q
         qdv = self._qd
@@ -193,7 +227,6 @@ class LocalNominalModel:
         qv[i] = q_i
         qdv[i] = qdot_i
         M_ii, rest = self.dynamics.row(i, qv, qdv, qddv)
-        friction = self.viscous * qdot_i + self.coulomb * math.tanh(qdot_i / self.v_scale)
         return M_ii, rest + friction
 
 
@@ -241,7 +274,8 @@ class JointModuleLaw:
         self.K_T = ctrl.transmission.torque_gain
         self.D_T = ctrl.transmission.damping
         # The g network learns a dimensionless multiplier of the nominal g_0 = 1/M_i0.
-        self.rbf = RbfCompensator(ctrl.rbf, 1.0)
+        # Centers on the region this module's inputs visit (hdforce.rbf_centers).
+        self.rbf = RbfCompensator(module_rbf_params(config, joint), 1.0)
         obs = ctrl.velocity_observer
         self.link_observer = VelocityObserver(obs.link_bandwidth, obs.damping)
         self.motor_observer = VelocityObserver(obs.motor_bandwidth, obs.damping)

@@ -88,8 +88,9 @@ class GaussianRbf:
     ----------
     centers : (m, d) array_like
         Centers c_j; a 1-d array of length m is taken as m centers of dimension 1.
-    width : float
-        Common width b > 0 (same units as the input).
+    width : float or (d,) array_like
+        Common width b > 0 (same units as the input), or one width per input dimension
+        (``exp(-Σ_k (x_k - c_jk)² / (2 b_k²))``: eq. 28 in inputs scaled by 1/b_k).
 
     Attributes
     ----------
@@ -113,14 +114,27 @@ class GaussianRbf:
             raise ValueError(f"centers must have shape (m, d), got {c.shape}")
         if not np.all(np.isfinite(c)):
             raise ValueError("centers must be finite")
-        if not (math.isfinite(width) and width > 0.0):
-            raise ValueError(f"width must be > 0, got {width}")
+        b = np.array(width, dtype=np.float64).reshape(-1)
+        if b.size == 1:
+            b = np.full(c.shape[1], b[0])
+        if b.size != c.shape[1] or not (np.all(np.isfinite(b)) and np.all(b > 0.0)):
+            raise ValueError(f"width must be > 0 (one number or one per input dimension, "
+                             f"{c.shape[1]}), got {width}")
         c.setflags(write=False)
         self.centers = c
         self.m: int = int(c.shape[0])
         self.d: int = int(c.shape[1])
-        self.width = float(width)
+        b.setflags(write=False)
+        #: (d,) widths, one per input dimension
+        self.widths = b
+        self.width = float(b[0])
+        # Inputs and centers are scaled by 1/(sqrt(2) b_k): Φ_j = exp(-||x̃ - c̃_j||²).
+        scale = 1.0 / (math.sqrt(2.0) * b)
+        self._in_scale: tuple[float, ...] = tuple(float(v) for v in scale)
+        self._uniform = bool(np.all(b == b[0]))
         self._scale = -1.0 / (2.0 * self.width * self.width)
+        if not self._uniform:
+            c = c * scale
         self._rows: tuple[tuple[float, ...], ...] = tuple(
             tuple(float(v) for v in row) for row in c)
         self._cols: tuple[tuple[float, ...], ...] = tuple(
@@ -133,14 +147,21 @@ class GaussianRbf:
             xv = xv.reshape(1)
         if xv.shape[-1] != self.d:
             raise ValueError(f"RBF input must have {self.d} entries, got {xv.shape[-1]}")
-        sq = np.sum((xv[..., None, :] - self.centers) ** 2, axis=-1)
-        return np.asarray(np.exp(self._scale * sq))
+        if self._uniform:
+            sq = np.sum((xv[..., None, :] - self.centers) ** 2, axis=-1)
+            return np.asarray(np.exp(self._scale * sq))
+        sq = np.sum(((xv[..., None, :] - self.centers) / self.widths) ** 2, axis=-1)
+        return np.asarray(np.exp(-0.5 * sq))
 
     def basis_list(self, x: Sequence[float]) -> list[float]:
         """Φ(x) for one input ``x`` (d floats) as a new list of m floats, eq. 28."""
-        sc = self._scale
         exp = math.exp
         cols = self._cols
+        if self._uniform:
+            sc = self._scale
+        else:   # scaled inputs against the scaled centers (_cols, _rows)
+            sc = -1.0
+            x = [xk * s for xk, s in zip(x, self._in_scale, strict=True)]
         if self.d == 1:
             x0 = x[0]
             return [exp(sc * (x0 - a) * (x0 - a)) for a in cols[0]]

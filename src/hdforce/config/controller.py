@@ -8,7 +8,17 @@ from typing import Annotated, Any, ClassVar, Literal
 from annotated_types import Ge, Gt, Le, Lt
 from pydantic import ConfigDict
 
-from hdforce.config._schema import BOOL, FORBID, INT, NULLABLE_LIST, NUM, OPT_STR, STR, Number
+from hdforce.config._schema import (
+    BOOL,
+    FORBID,
+    INT,
+    NULLABLE_LIST,
+    NUM,
+    OPT_STR,
+    STR,
+    Number,
+    number_list,
+)
 
 Positive = Annotated[float, Gt(0), NUM]
 NonNegative = Annotated[float, Ge(0), NUM]
@@ -57,9 +67,11 @@ class RbfNetParams:
     Attributes
     ----------
     centers : tuple of tuple of float
-        ``neurons`` centers, each of the network's input dimension.
-    width : float
-        Common width b_j.
+        ``neurons`` centers, each of the network's input dimension; empty: placed by each
+        module from the task (:mod:`hdforce.rbf_centers`, the default).
+    width : float or tuple of float
+        Common width b_j (input units); one per input dimension when a tuple (the task
+        placement's widths, set from the spacing). Unused with task placement.
     rate : float
         Adaptation rate (eta of eqs. 41-43).
     """
@@ -67,8 +79,13 @@ class RbfNetParams:
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
 
     centers: tuple[tuple[Number, ...], ...]
-    width: Positive
+    width: Positive | tuple[Positive, ...]
     rate: NonNegative
+
+    @property
+    def from_task(self) -> bool:
+        """True when the centers are placed from the task (none given)."""
+        return len(self.centers) == 0
 
 
 @dataclass(frozen=True)
@@ -81,6 +98,13 @@ class RbfParams:
         Networks for f̂_i(q_i, q̇_i), ĝ_i(q_i), ĥ_i(|x_ie|).
     omega_rate : float
         Rate lambda of the robust term (eq. 44).
+    error_bounds : (3,) tuple of float
+        Bounds of the tracking errors ``[|∫e| (rad·s), |e| (rad), |ė| (rad/s)]`` the task
+        placement of the centers assumes (:mod:`hdforce.rbf_centers`): ĥ's centers span
+        [0, bound] in each dimension, f̂'s and ĝ's regions are the reference's padded by the
+        position and velocity bounds.
+    neurons : int
+        Centers per network.
     sigma : float
         σ-modification leakage (1/s) that keeps weights bounded.
     weight_bound : float
@@ -97,6 +121,9 @@ class RbfParams:
     g: RbfNetParams
     h: RbfNetParams
     omega_rate: NonNegative = 0.002
+    error_bounds: Annotated[tuple[Positive, Positive, Positive], number_list(3)] = (
+        0.001, 0.001, 0.01)
+    neurons: Annotated[int, Ge(1), Le(100), INT] = 7
     sigma: NonNegative = 0.01
     weight_bound: Positive = 100.0
     omega_bound: NonNegative = 10.0
@@ -205,6 +232,13 @@ class ControllerParams:
     Attributes
     ----------
     law : {"project", "paper_literal"}
+    model : {"chain", "local"}
+        The module's nominal rigid-link model (``hdforce.control_law.LocalNominalModel``,
+        docs/paper_mapping.md): ``chain`` (default) evaluates its row of the nominal chain
+        model with the other modules at their references; ``local`` is the paper's
+        decentralized model, the module's own link about its own axis from its own data only
+        (everything else is coupling for the RBF networks and ω̂).
+
         The control rate is ``1 / simulation.control_period`` (there is no separate rate
         setting: ``controller.rate_hz`` was removed).
     gains_file : str or None
@@ -216,6 +250,7 @@ class ControllerParams:
     rbf: RbfParams
     law: Annotated[Literal["project", "paper_literal"], STR] = field(default="project",
                                                                      kw_only=True)
+    model: Annotated[Literal["chain", "local"], STR] = field(default="chain", kw_only=True)
     synthesis: SynthesisParams = field(default_factory=SynthesisParams, kw_only=True)
     force: ForceLoopParams = field(default_factory=ForceLoopParams, kw_only=True)
     transmission: TransmissionLoopParams = field(default_factory=TransmissionLoopParams,
@@ -228,18 +263,21 @@ class ControllerParams:
 
 
 
-# The sections as written in a file: the RBF networks' centers default to an even grid whose size
-# is ``rbf.neurons`` (built at load), and each network has its own defaults.
+# The sections as written in a file: each network's centers are placed by each module from the
+# task (:mod:`hdforce.rbf_centers`) unless given explicitly, and each network has its own defaults.
 
 
 @dataclass(frozen=True)
 class RbfNetSection:
-    """``controller.rbf.f`` / ``.g`` as written: centers default to ``neurons`` points evenly
-    spread on [-SPAN, SPAN] in every input dimension (a list of ``neurons`` centers, each a list
-    of the network's input dimension; a number for a 1-D network)."""
+    """``controller.rbf.f`` / ``.g`` / ``.h`` as written.
+
+    ``centers`` null (the default): each module places the network's ``neurons`` centers on
+    the region its inputs visit, from the task's references and ``rbf.error_bounds``, with
+    widths set from the spacing (:mod:`hdforce.rbf_centers`; ``width`` is then unused). A list
+    of ``neurons`` centers (each a list of the network's input dimension; a number for a 1-D
+    network) is used as given, with the common ``width``."""
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
-    SPAN: ClassVar[float] = 2.0
 
     centers: Annotated[list[Any] | None, NULLABLE_LIST] = None
     width: Positive = 1.5
@@ -248,9 +286,7 @@ class RbfNetSection:
 
 @dataclass(frozen=True)
 class RbfHSection(RbfNetSection):
-    """``controller.rbf.h`` as written (its input |x_e| is small: a narrower grid)."""
-
-    SPAN: ClassVar[float] = 0.5
+    """``controller.rbf.h`` as written (another default rate)."""
 
     width: Positive = 0.5
     rate: NonNegative = 0.0
@@ -258,13 +294,11 @@ class RbfHSection(RbfNetSection):
 
 @dataclass(frozen=True)
 class RbfSection(RbfParams):
-    """``controller.rbf`` as written: :class:`RbfParams` with ``neurons`` and the networks'
-    sections."""
+    """``controller.rbf`` as written: :class:`RbfParams` with the networks' sections."""
 
     f: RbfNetSection = field(default_factory=RbfNetSection)  # type: ignore[assignment]
     g: RbfNetSection = field(default_factory=RbfNetSection)  # type: ignore[assignment]
     h: RbfHSection = field(default_factory=RbfHSection)  # type: ignore[assignment]
-    neurons: Annotated[int, Ge(1), Le(100), INT] = 7
 
 
 @dataclass(frozen=True)

@@ -367,23 +367,16 @@ def _controller(data: Any, file: str) -> ControllerParams:
 
 
 def _rbf_net(sec: RbfNetSection, dim: int, neurons: int, file: str, key: str) -> RbfNetParams:
-    if sec.centers is None:
-        span = sec.SPAN
-        if neurons == 1:
-            centers: tuple[tuple[float, ...], ...] = (tuple(0.0 for _ in range(dim)),)
-        else:
-            centers = tuple(tuple(-span + 2 * span * k / (neurons - 1) for _ in range(dim))
-                            for k in range(neurons))
-    else:
-        if len(sec.centers) != neurons:
-            raise ConfigError(file, f"{key}.centers", f"must be a list of {neurons} centers")
-        rows = []
-        for i, c in enumerate(sec.centers):
-            row = [c] if isinstance(c, (int, float)) and not isinstance(c, bool) and dim == 1 \
-                else c
-            if not isinstance(row, Sequence) or isinstance(row, str) or len(row) != dim:
-                raise ConfigError(file, f"{key}.centers[{i}]", f"must be a list of {dim} numbers")
-            rows.append(tuple(number(v, file, f"{key}.centers[{i}][{j}]")
-                              for j, v in enumerate(row)))
-        centers = tuple(rows)
-    return RbfNetParams(centers=centers, width=sec.width, rate=sec.rate)
+    if sec.centers is None:      # placed by each module from the task (hdforce.rbf_centers)
+        return RbfNetParams(centers=(), width=sec.width, rate=sec.rate)
+    if len(sec.centers) != neurons:
+        raise ConfigError(file, f"{key}.centers", f"must be a list of {neurons} centers")
+    rows = []
+    for i, c in enumerate(sec.centers):
+        row = [c] if isinstance(c, (int, float)) and not isinstance(c, bool) and dim == 1 \
+            else c
+        if not isinstance(row, Sequence) or isinstance(row, str) or len(row) != dim:
+            raise ConfigError(file, f"{key}.centers[{i}]", f"must be a list of {dim} numbers")
+        rows.append(tuple(number(v, file, f"{key}.centers[{i}][{j}]")
+                          for j, v in enumerate(row)))
+    return RbfNetParams(centers=tuple(rows), width=sec.width, rate=sec.rate)
