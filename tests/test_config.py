@@ -30,20 +30,23 @@ IDEAL_A = "config/ideal/config_a.yaml"
 def test_paper_configurations_load() -> None:
     a = load_config(A)
     b = load_config("config/config_b.yaml")
+    c = load_config("config/config_c.yaml")
     assert a.joint_names == b.joint_names == ("joint1", "joint2")
+    assert c.joint_names == ("joint1", "joint2", "joint3") and c.constraint.type == "line"
+    assert a.controller == c.controller  # the same controller section for c
     assert a.plant.module("joint2").mounting == "base"
     assert b.plant.module("joint2").mounting == "serial"
     assert a.constraint.type == "line" and b.constraint.type == "joint_cosine"
     assert a.controller == b.controller  # one set of controller parameters for both
     # realistic by default: the controllers are told the data sheet, not the plant
-    for cfg in (a, b):
+    for cfg in (a, b, c):
         assert cfg.nominal != cfg.plant
         for mod, told in zip(cfg.plant.modules, cfg.nominal.modules, strict=True):
             assert told.harmonic_drive.K_fo == 1.0e4 and mod.harmonic_drive.K_fo == 9.0e3
             assert not mod.transmission.ideal and told.transmission.ideal
             assert mod.encoders.link_bits == 20 and not mod.encoders.publish_velocity
     # the ideal variants: controllers told the truth, exact encoders with velocities
-    for name in ("a", "b"):
+    for name in ("a", "b", "c"):
         ideal = load_config(f"config/ideal/config_{name}.yaml")
         assert ideal.nominal == ideal.plant
         assert all(m.transmission.ideal and m.encoders.publish_velocity
@@ -138,7 +141,12 @@ def test_single_neuron_networks_are_valid() -> None:
     raw = _raw()
     raw["controller"]["rbf"] = {"neurons": 1}
     cfg = parse_config(raw, "cfg.yaml")
-    assert cfg.controller.rbf.f.centers == ((0.0, 0.0),)
+    assert cfg.controller.rbf.f.from_task and cfg.controller.rbf.neurons == 1
+    from hdforce.rbf_centers import module_rbf_params
+
+    placed = module_rbf_params(cfg, "joint1")
+    assert len(placed.f.centers) == len(placed.g.centers) == len(placed.h.centers) == 1
+    assert placed.h.centers == ((0.0, 0.0, 0.0),)
 
 
 def test_yaml_floats_and_files(tmp_path: Path) -> None:
@@ -181,7 +189,8 @@ def test_defaults_are_the_dataclasses_defaults() -> None:
     assert cfg.controller.synthesis == SynthesisParams()
     assert cfg.controller.estimator == EstimatorParams()
     assert cfg.controller.law == "project" and cfg.controller.gains_file is None
-    assert len(cfg.controller.rbf.f.centers) == 7 and cfg.controller.rbf.sigma == 0.01
+    assert cfg.controller.rbf.neurons == 7 and cfg.controller.rbf.sigma == 0.01
+    assert cfg.controller.rbf.f.from_task and cfg.controller.model == "chain"
 
 
 def test_committed_json_schema_is_current() -> None:

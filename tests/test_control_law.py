@@ -107,3 +107,63 @@ def test_free_space_tracking_in_the_lockstep_loop(path: str) -> None:
     assert np.max(err) < 5e-4, np.max(err, axis=0)
     # the torque estimate is the model inversion of exact encoders: exact to 1e-9 N m
     assert np.max(np.abs(rec.tau_hat - rec.joint_torque)) < 1e-6
+
+
+def _model_error(rec: object, joint: int, window: float) -> float:
+    """rms of the module's acceleration model error: the true link acceleration (from the
+    ground-truth velocity) minus what the module's model predicts, f̂ + ĥ + ω̂ + ĝ τ (the
+    nominal model plus the networks, τ the true transmitted torque), over t >= window."""
+    from hdforce.evaluation import RunRecord
+
+    assert isinstance(rec, RunRecord) and rec.link_velocity is not None
+    tele = rec.telemetry[rec.names[joint]]
+    col = {n: tele[:, k] for k, n in enumerate(rec.telemetry_fields)}
+    qdd = np.gradient(rec.link_velocity[:, joint], rec.time)
+    pred = col["f_hat"] + col["h_hat"] + col["omega_hat"] \
+        + col["g_hat"] * rec.joint_torque[:, joint]
+    sel = rec.time >= window
+    return float(np.sqrt(np.mean((qdd - pred)[sel] ** 2)))
+
+
+def test_local_model_networks_learn_the_coupling() -> None:
+    """``controller.model: local`` on the ideal config a, free space: the coupling of the other
+    link (its inertia, motion and gravity, left out of module 1's own-link model) is learned by
+    f̂, ĝ, ĥ, ω̂ with the shipped rates: the model error of module 1 falls, against the same run
+    with every rate 0 (the nominal own-link model alone: its error is the coupling itself)."""
+    from hdforce.closed_loop import simulate
+
+    cfg = load_config(IDEAL_A).with_overrides(
+        {"controller": {"model": "local"}, "task": {"smooth_start": 0.5}})
+    off = cfg.with_overrides({"controller": {"rbf": {
+        "f": {"rate": 0.0}, "g": {"rate": 0.0}, "h": {"rate": 0.0}, "omega_rate": 0.0}}})
+    g = gains_for(cfg)
+    on_rec = simulate(cfg, 3.0, constrained=False, gains=g)
+    off_rec = simulate(off, 3.0, constrained=False, gains=g)
+    e_on, e_off = _model_error(on_rec, 0, 1.5), _model_error(off_rec, 0, 1.5)
+    print(f"module 1 acceleration model error rms: {e_off:.3g} rad/s² (rates 0) -> "
+          f"{e_on:.3g} rad/s² (learning)")
+    assert e_off > 1.0            # the coupling is there: own-link model alone is wrong
+    assert e_on < 0.85 * e_off   # measured: 21.7 -> 17.0 rad/s²
+    # bounded: the g multiplier stays in its band, the weights within their bound
+    law = JointModuleLaw(cfg, "joint1", g, None)
+    tele = on_rec.telemetry["joint1"][:, on_rec.telemetry_fields.index("g_hat")]
+    g0 = 1.0 / law.nominal.own_inertia
+    assert np.all(tele >= 0.5 * g0 - 1e-12) and np.all(tele <= 2.0 * g0 + 1e-12)
+
+
+def test_local_model_is_the_own_link_only() -> None:
+    cfg = load_config(IDEAL_A).with_overrides({"controller": {"model": "local"}})
+    ref = TaskReference(cfg).at(0.0)
+    for joint in cfg.joint_names:
+        link = cfg.nominal.module(joint).link
+        model = LocalNominalModel(cfg, joint)
+        m0, demand = model.terms(0.7, 0.0, ref)
+        assert m0 == pytest.approx(link.inertia + link.mass * link.com ** 2, rel=1e-12)
+        # module 1 (on the base) and module 2 (base-mounted): the angle is absolute
+        assert demand == pytest.approx(link.mass * link.com * 9.81 * math.cos(0.7), rel=1e-12)
+    # a serial module further out does not know its absolute angle: no own gravity
+    b = load_config(IDEAL_B).with_overrides({"controller": {"model": "local"}})
+    m0, demand = LocalNominalModel(b, "joint2").terms(2.0, 0.0, TaskReference(b).at(0.0))
+    link = b.nominal.module("joint2").link
+    assert demand == 0.0
+    assert m0 == pytest.approx(link.inertia + link.mass * link.com ** 2, rel=1e-12)

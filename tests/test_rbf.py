@@ -10,8 +10,9 @@ import pytest
 
 from hdforce.config import RbfNetParams, RbfParams, load_config
 from hdforce.rbf import AdaptiveRbfNetwork, GaussianRbf, RbfCompensator
+from hdforce.rbf_centers import module_rbf_params
 
-PARAMS = load_config("config/config_a.yaml").controller.rbf
+PARAMS = module_rbf_params(load_config("config/config_a.yaml"), "joint1")
 
 
 def net(dim: int, m: int, rate: float, width: float = 0.8, seed: int = 0) -> RbfNetParams:

@@ -106,7 +106,7 @@ class GaussianRbf:
     m = 7, d <= 3).
     """
 
-    def __init__(self, centers: ArrayLike, width: float) -> None:
+    def __init__(self, centers: ArrayLike, width: float | Sequence[float]) -> None:
         c = np.array(centers, dtype=np.float64)
         if c.ndim == 1:
             c = c[:, None]
@@ -203,6 +203,9 @@ class AdaptiveRbfNetwork:
     """
 
     def __init__(self, params: RbfNetParams, sigma: float, weight_bound: float) -> None:
+        if params.from_task:
+            raise ValueError("the network's centers are placed from the task: pass "
+                             "hdforce.rbf_centers.module_rbf_params(config, joint)")
         self.rbf = GaussianRbf(params.centers, params.width)
         self.rate = float(params.rate)
         self.sigma = float(sigma)

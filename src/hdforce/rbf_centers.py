@@ -61,7 +61,7 @@ def task_cycle(config: Config, joint: str, samples: int = CYCLE_SAMPLES
     k = samples if period > 0.0 else 1
     t = t0 + period * np.arange(k) / k
     ref = TaskReference(config)
-    for tj in np.linspace(0.0, t0, max(2, int(math.ceil(t0 / 0.01)) + 1))[:-1]:
+    for tj in np.linspace(0.0, t0, max(2, math.ceil(t0 / 0.01) + 1))[:-1]:
         ref.at_lists(float(tj))     # the on_constraint module follows its branch from q(0)
     i = config.nominal.index(joint)
     q = np.zeros(k)
@@ -124,6 +124,7 @@ def module_rbf_params(config: Config, joint: str) -> RbfParams:
         g = RbfNetParams(centers=tuple((x,) for x in qs), width=step, rate=g.rate)
     if h.from_task:
         bounds = (b_int, b_e, b_v)
+        hw: tuple[float, ...]
         if m == 1:
             hc: tuple[tuple[float, ...], ...] = ((0.0, 0.0, 0.0),)
             hw = bounds
