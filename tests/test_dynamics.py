@@ -15,7 +15,7 @@ import pytest
 from hdforce.config import RobotParams, load_config, parse_config
 from hdforce.dynamics import ChainDynamics
 
-CONFIGS = ["config/config_a.yaml", "config/config_b.yaml"]
+CONFIGS = ["config/config_a.yaml", "config/config_b.yaml", "config/config_c.yaml"]
 
 
 def _points(robot: RobotParams, q: np.ndarray) -> list[tuple[float, np.ndarray, float, float]]:
