@@ -271,3 +271,25 @@ def test_omega_law_sign_cancels_a_constant_disturbance() -> None:
     # the other sign (omega_hat' = -lambda s) drives omega_hat to its clip instead
     comp_bad, e_bad, _ = run(-1.0)
     assert abs(comp_bad.omega_hat) == 10.0 and abs(e_bad) > 1.0
+
+
+@pytest.mark.parametrize("path", ["config/ideal/config_a.yaml", "config/config_b.yaml",
+                                  "config/config_c.yaml"])
+def test_task_placed_centres_cover_the_task_cycle(path: str) -> None:
+    """Every point of each module's reference cycle is near a centre: some f̂ basis is > 0.8
+    there (measured >= 0.87; the old diagonal default: 0.73 on config a module 2), some ĝ
+    basis >= e^{-1/2} (width = spacing); ĥ's centres span [0, error_bounds]."""
+    from hdforce.rbf_centers import task_cycle
+
+    cfg = load_config(path)
+    bounds = cfg.controller.rbf.error_bounds
+    for joint in cfg.joint_names:
+        p = module_rbf_params(cfg, joint)
+        _, q, qd, _ = task_cycle(cfg, joint)
+        phi_f = GaussianRbf(p.f.centers, p.f.width).basis(np.column_stack([q, qd]))
+        phi_g = GaussianRbf(p.g.centers, p.g.width).basis(q[:, None])
+        assert np.min(np.max(phi_f, axis=1)) > 0.8, (joint, np.min(np.max(phi_f, axis=1)))
+        assert np.min(np.max(phi_g, axis=1)) > math.exp(-0.5) - 1e-9, joint
+        assert len(p.f.centers) == len(p.g.centers) == len(p.h.centers) == 7
+        np.testing.assert_allclose(p.h.centers[0], 0.0)
+        np.testing.assert_allclose(p.h.centers[-1], bounds)
