@@ -608,8 +608,9 @@ def _int(value: str | None) -> int:
 # Free-space baseline (eq. 15)
 
 _SIM_SOURCES = ("model.py", "passive.c", "passive.py", "physics.py")
-_LAW_SOURCES = ("control_law.py", "estimator.py", "rbf.py", "reference.py", "lmi.py",
-                "dynamics.py", "harmonic_drive.py", "kinematics.py")
+_LAW_SOURCES = ("control_law.py", "estimator.py", "rbf.py", "rbf_centers.py", "reference.py",
+                "lmi.py", "dynamics.py", "harmonic_drive.py", "kinematics.py",
+                "config/controller.py")   # the controller's defaults (not in the raw YAML)
 
 
 def cache_dir() -> Path:
