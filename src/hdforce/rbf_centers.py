@@ -20,7 +20,11 @@ f̂_i(q_i, q̇_i)
     held joint) gets its centers evenly on the q_i axis over [q̄ - r_q, q̄ + r_q] instead (widths:
     the spacing in q, r_q̇ in q̇).
 ĝ_i(q_i)
-    Evenly on [min q_d,i - b_e, max q_d,i + b_e] over the cycle, width = the spacing.
+    Evenly on [min q_d,i - b_e, max q_d,i + b_e] over the cycle, width = half that range (at
+    least the spacing): ĝ is a multiplier of g_0 = 1/M_i0 and the inertia a module drives
+    varies slowly over its range. Measured on the realistic config a (chain, 20 s, window
+    [5, 20] s, ``scripts/model_table.py``): width = the spacing gave a position error max of
+    6.63 mrad (ĝ learning the noise locally), half the range 2.42 mrad, every rate 0 2.77 mrad.
 ĥ_i(|x_ie|)
     Evenly on the diagonal of the error box, ``c_j = j/(m - 1) · (b_∫e, b_e, b_ė)``, width in
     each dimension = the spacing b_k/(m - 1).
@@ -120,8 +124,10 @@ def module_rbf_params(config: Config, joint: str) -> RbfParams:
         centers, widths = f_centers(q, qd, m, b_e, b_v)
         f = RbfNetParams(centers=centers, width=widths, rate=f.rate)
     if g.from_task:
-        qs, step = _even(float(np.min(q)) - b_e, float(np.max(q)) + b_e, m)
-        g = RbfNetParams(centers=tuple((x,) for x in qs), width=step, rate=g.rate)
+        lo, hi = float(np.min(q)) - b_e, float(np.max(q)) + b_e
+        qs, step = _even(lo, hi, m)
+        g = RbfNetParams(centers=tuple((x,) for x in qs), width=max(step, 0.5 * (hi - lo)),
+                         rate=g.rate)
     if h.from_task:
         bounds = (b_int, b_e, b_v)
         hw: tuple[float, ...]
