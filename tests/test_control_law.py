@@ -143,7 +143,7 @@ def test_local_model_networks_learn_the_coupling() -> None:
     print(f"module 1 acceleration model error rms: {e_off:.3g} rad/s² (rates 0) -> "
           f"{e_on:.3g} rad/s² (learning)")
     assert e_off > 1.0            # the coupling is there: own-link model alone is wrong
-    assert e_on < 0.85 * e_off   # measured: 21.7 -> 17.0 rad/s²
+    assert e_on < 0.5 * e_off   # measured: 21.7 -> 5.11 rad/s²
     # bounded: the g multiplier stays in its band, the weights within their bound
     law = JointModuleLaw(cfg, "joint1", g, None)
     tele = on_rec.telemetry["joint1"][:, on_rec.telemetry_fields.index("g_hat")]
