@@ -288,10 +288,11 @@ class RbfNetSection:
 class RbfHSection(RbfNetSection):
     """``controller.rbf.h`` as written (another default rate).
 
-    η_h = 5: measured on the ideal config a (8 s, window [4, 8] s): force error rms 0.001829 N
-    with it vs 0.001835 N at η_h = 0 (chain model), 0.01049 N vs 0.01044 N at η_h = 0.5
-    (local model): with centres on [0, error_bounds] it is a small, bounded, error-scheduled
-    bias that changes the force error by < 1 %."""
+    η_h = 5: measured on the ideal config a (8 s, window [4, 8] s, with ĝ widths = the
+    spacing): force error rms 0.001829 N with it vs 0.001835 N at η_h = 0 (chain model),
+    0.01049 N vs 0.01044 N at η_h = 0.5 (local model); realistic config a (chain, 20 s, window
+    [5, 20] s): 1.15 N either way. With centres on [0, error_bounds] it is a small, bounded,
+    error-scheduled bias that changes the force error by < 1 %."""
 
     width: Positive = 0.5
     rate: NonNegative = 5.0
