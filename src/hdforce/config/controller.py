@@ -291,8 +291,8 @@ class RbfHSection(RbfNetSection):
     η_h = 5: measured on the ideal config a (8 s, window [4, 8] s, with ĝ widths = the
     spacing): force error rms 0.001829 N with it vs 0.001835 N at η_h = 0 (chain model),
     0.01049 N vs 0.01044 N at η_h = 0.5 (local model); realistic config a (chain, 20 s, window
-    [5, 20] s): 1.15 N either way. With centres on [0, error_bounds] it is a small, bounded,
-    error-scheduled bias that changes the force error by < 1 %."""
+    [5, 20] s): 1.15 N at η_h = 0, 1.16 N at 5. With centres on [0, error_bounds] it is a
+    small, bounded, error-scheduled bias that changes the force error by < 1 %."""
 
     width: Positive = 0.5
     rate: NonNegative = 5.0
