@@ -428,7 +428,8 @@ def test_realtime_mode_runs_and_counts_missing() -> None:
     res = run_bridge(cfg, lambda ctx: [HoldingController(cfg, "joint1", context=ctx),
                                        EvenController(cfg, "joint2", context=ctx)],
                      mode="realtime", duration=0.2, publish_ground_truth=False,
-                     max_command_age=0.0)     # counting only: no stale-command watchdog
+                     max_command_age=0.0,     # counting only: no stale-command watchdog
+                     warmup_cycles=0)         # and no lockstep warm-up (joint2 skips samples)
     c = res.bridge_counters
     assert res.finished and c["steps"] == 200
     assert c["commands_accepted"] > 0
@@ -451,7 +452,7 @@ def test_realtime_watchdog_brakes_a_module_whose_commands_go_stale() -> None:
     res = run_bridge(cfg, lambda ctx: [FirstFiveController(cfg, "joint1", context=ctx),
                                        FirstFiveController(cfg, "joint2", context=ctx)],
                      mode="realtime", duration=0.3, publish_ground_truth=False,
-                     max_command_age=0.02)
+                     max_command_age=0.02, warmup_cycles=0)
     # well before the 1 s wall-clock command timeout: the held commands are > 20 ms stale
     assert res.finished and res.bridge_counters["steps"] == 300
     assert sorted(res.safe_state) == ["joint1", "joint2"]
@@ -461,7 +462,8 @@ def test_realtime_watchdog_brakes_a_module_whose_commands_go_stale() -> None:
 def test_realtime_missing_module_is_braked() -> None:
     cfg = load_config(CONFIG_A)
     res = run_bridge(cfg, holders(cfg, ["joint1"]), mode="realtime", duration=0.3,
-                     startup_timeout=0.1, publish_ground_truth=False, max_command_age=0.0)
+                     startup_timeout=0.1, publish_ground_truth=False, max_command_age=0.0,
+                     warmup_cycles=0)
     assert res.finished and res.bridge_counters["steps"] == 300
     assert res.safe_state == ["joint2"]
     assert res.brake_on == [0, 1]
@@ -471,18 +473,19 @@ def test_realtime_missing_module_is_braked() -> None:
 def test_realtime_bookkeeping_late_stale_future(ros_context: Context) -> None:
     """Drives the real-time command path directly (no wall clock): deterministic counts."""
     cfg = load_config(CONFIG_A)
-    bridge = SimBridgeNode(cfg, mode="realtime", context=ros_context)
+    bridge = SimBridgeNode(cfg, mode="realtime", context=ros_context, warmup_cycles=0)
     try:
         bridge._start()
+        assert bridge.realtime is not None and not bridge.realtime.warming
 
         def send(k: int, value: float = 0.01, joint: str = "joint1") -> None:
             bridge._on_command(0, common.effort_message(k * PERIOD_NS, joint, value))
 
         send(0)
         assert bridge.counters["commands_accepted"] == 1
-        bridge._advance_realtime()                 # leaves sample 0: joint2 missing
+        bridge.realtime.advance()                 # leaves sample 0: joint2 missing
         assert bridge.counters["missing"] == 1
-        bridge._advance_realtime()                 # leaves sample 1: both missing
+        bridge.realtime.advance()                 # leaves sample 1: both missing
         assert bridge.counters["missing"] == 3
         send(1)                                    # answers sample 1 while 2 is the latest
         assert bridge.counters["late"] == 1
@@ -498,7 +501,7 @@ def test_realtime_bookkeeping_late_stale_future(ros_context: Context) -> None:
         send(2, math.nan, "joint1")
         assert bridge.counters["rejected_non_finite"] == 1
         assert bridge.counters["commands_accepted"] == 3
-        bridge._advance_realtime()
+        bridge.realtime.advance()
         g = bridge.physics.ground_truth()
         assert g.motor_torque[0] == cfg.plant.module("joint1").motor_torque_limit
     finally:
@@ -600,3 +603,71 @@ def test_console_script_bad_config_exits_two_with_one_line(
 def test_environment_is_isolated() -> None:
     assert 1 <= int(os.environ["ROS_DOMAIN_ID"]) <= 232
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+
+
+def test_realtime_starts_with_a_lockstep_warmup(ros_context: Context) -> None:
+    """The first ``warmup_cycles`` samples are stepped in lockstep (each waits for every
+    module's answer; nothing is missing or late); then the wall clock starts at the current
+    sample, each module holding its answer to the sample before."""
+    cfg = load_config(CONFIG_A)
+    bridge = SimBridgeNode(cfg, mode="realtime", context=ros_context, warmup_cycles=3)
+    try:
+        bridge._start()
+        rt = bridge.realtime
+        assert rt is not None and rt.warming and bridge.k == 0
+        lockstep_timer = bridge.timer
+        for k in range(3):
+            bridge._on_command(0, common.effort_message(k * PERIOD_NS, "joint1", 0.01))
+            assert bridge.k == k                          # waits for joint2
+            bridge._on_command(1, common.effort_message(k * PERIOD_NS, "joint2", 0.02))
+            assert bridge.k == k + 1
+        assert not rt.warming and rt.warmed_k == 3
+        assert bridge.timer is not lockstep_timer          # the wall-clock timer now
+        assert bridge.held_ns == [2 * PERIOD_NS] * 2 and bridge.cmd == [0.01, 0.02]
+        c = bridge.counters
+        assert c["missing"] == 0 and c["late"] == 0 and c["steps"] == 3
+        # real-time bookkeeping from here on: an answer to the current sample is held
+        bridge._on_command(0, common.effort_message(3 * PERIOD_NS, "joint1", 0.03))
+        assert bridge.held_ns[0] == 3 * PERIOD_NS and bridge.k == 3
+        rt.advance()                                      # leaves sample 3: joint2 missing
+        assert c["missing"] == 1 and bridge.k == 4
+        values = {kv.key: kv.value for kv in bridge.status_message().status[0].values}
+        assert values["warmup_cycles"] == "3"
+    finally:
+        bridge.destroy_node()
+
+
+def test_latency_log_against_numpy() -> None:
+    from hdforce_sim.realtime import HISTOGRAM_EDGES_US, LatencyLog
+
+    log = LatencyLog(ring=8)
+    rng = np.random.default_rng(3)
+    lat_us = rng.uniform(50.0, 5000.0, 40)
+    for k, lat in enumerate(lat_us):
+        log.published(k, 100.0 + 0.001 * k)
+        assert log.arrived(k, 100.0 + 0.001 * k + lat * 1e-6) == pytest.approx(lat, abs=1e-6)
+    assert log.arrived(40 - 9, 200.0) is None          # fell out of the ring
+    assert log.arrived(99, 200.0) is None              # never published
+    s = log.summary()
+    assert s["count"] == 40
+    assert s["p50"] == pytest.approx(np.percentile(lat_us, 50), abs=0.1)
+    assert s["p99"] == pytest.approx(np.percentile(lat_us, 99), abs=0.1)
+    assert s["max"] == pytest.approx(lat_us.max(), abs=0.1)
+    h = log.histogram()
+    assert h["edges_us"] == pytest.approx(list(HISTOGRAM_EDGES_US), abs=1e-3)  # rounded
+    assert sum(h["counts"]) == 40
+    assert LatencyLog().summary()["count"] == 0
+
+
+def test_status_reports_latency(ros_context: Context) -> None:
+    cfg = load_config(CONFIG_A)
+    bridge = SimBridgeNode(cfg, context=ros_context)
+    try:
+        bridge._start()
+        bridge._on_command(0, common.effort_message(0, "joint1", 0.01))
+        bridge._on_command(1, common.effort_message(0, "joint2", 0.01))   # both: a step
+        values = {kv.key: kv.value for kv in bridge.status_message().status[0].values}
+        assert 0.0 <= float(values["latency_p50_us"]) <= float(values["latency_max_us"])
+        assert bridge.latency.summary()["count"] == 2
+    finally:
+        bridge.destroy_node()

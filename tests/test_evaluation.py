@@ -48,3 +48,25 @@ def test_metrics_of_a_synthetic_record(tmp_path: Path) -> None:
     assert [p.name for p in paths] == ["position_tracking.png", "position_error.png",
                                        "force_tracking.png", "torque_estimate.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_latency_figures_and_histogram(tmp_path: Path) -> None:
+    import json
+
+    from hdforce.evaluation import plot_latency
+    from hdforce.nodes.graph import latency_figures
+
+    edges = [10.0, 100.0, 1000.0, 10000.0]
+    status = {"latency_p50_us": "250.5", "latency_p99_us": "900.0", "latency_max_us": "4000.0",
+              "late": "7", "warmup_cycles": "100",
+              "latency_histogram": json.dumps({"edges_us": edges, "counts": [1, 5, 2]})}
+    loop = {"mode": "realtime", **latency_figures(status)}
+    assert loop["latency_us"] == {"p50": 250.5, "p99": 900.0, "max": 4000.0}
+    assert loop["late_commands"] == 7 and loop["warmup_cycles"] == 100
+    assert loop["latency_histogram"]["counts"] == [1, 5, 2]
+    [path] = plot_latency(loop, tmp_path)
+    assert path.stat().st_size > 0
+    # a lockstep run, or a status without a histogram: no figure; a bad value reads as NaN
+    assert plot_latency({**loop, "mode": "lockstep"}, tmp_path) == []
+    bad = latency_figures({"latency_p50_us": "x", "latency_histogram": "{"})
+    assert math.isnan(bad["latency_us"]["p50"]) and "latency_histogram" not in bad

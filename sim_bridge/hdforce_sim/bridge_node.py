@@ -22,7 +22,8 @@ Modes
     period to k+1. The current sample is republished every 50 ms while waiting (a subscriber may
     not be matched yet); a repeated stamp gets the same answer, counted as a duplicate.
 ``realtime``
-    A wall-clock timer steps the physics at the control period (catching up at most 10 periods
+    After a warm-up of ``warmup_cycles`` samples in lockstep (:mod:`hdforce_sim.realtime`), a
+    wall-clock timer steps the physics at the control period (catching up at most 5 periods
     per tick; further lag is dropped and counted as ``overruns``) and applies the latest command
     held from each module. ``late`` counts commands whose stamp is older than the latest sample;
     ``missing`` counts, at every step, the modules with no command for the sample being left.
@@ -57,7 +58,10 @@ Parameters
 ``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
 and ``startup_timeout`` (wall s), ``publish_ground_truth``, ``config`` (path, when no Config is
 given), ``link_key_file`` (empty: no authentication), ``physics_dt``, ``control_period`` (s; 0 =
-from the configuration).
+from the configuration), ``warmup_cycles`` (real time: samples stepped in lockstep before the
+wall clock starts). Every accepted command's latency (its arrival minus its sample's
+publication, wall clock) is summarized in ``/sim/status`` (``latency_p50_us``, ``_p99_us``,
+``_max_us``, ``latency_histogram``).
 """
 
 from __future__ import annotations
@@ -83,6 +87,7 @@ from hdforce.config import Config, load_config
 from hdforce.errors import ConfigError, SimulationError
 from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
 from hdforce_sim.physics import Physics
+from hdforce_sim.realtime import LatencyLog, RealtimeControl
 from hdforce_sim.rejoin import RejoinControl
 
 MODES = ("lockstep", "realtime")
@@ -90,8 +95,6 @@ MODES = ("lockstep", "realtime")
 REPUBLISH_PERIOD = 0.05
 #: Wall seconds between two log lines of one (joint, reason).
 LOG_THROTTLE = 2.0
-#: Real time: most control periods stepped in one timer tick.
-MAX_CATCH_UP = 10
 #: Lockstep with every module braked: most steps per watchdog tick (keeps signals responsive).
 MAX_FREE_STEPS = 200
 
@@ -216,6 +219,12 @@ class SimBridgeNode(Node):
             "wall seconds to wait for the first command of every module", D, 1e-6)
         self.publish_ground_truth: bool = self._declare(
             "publish_ground_truth", True, "publish /sim/* ground truth", B)
+        warmup = self.declare_parameter(
+            "warmup_cycles", 100, ParameterDescriptor(
+                name="warmup_cycles", type=ParameterType.PARAMETER_INTEGER,
+                description="real time: samples stepped in lockstep (every module answered) "
+                            "before the wall clock starts",
+                integer_range=[IntegerRange(from_value=0, to_value=100000, step=1)])).value
         decimation = self.declare_parameter(
             "truth_decimation", 1, ParameterDescriptor(
                 name="truth_decimation", type=ParameterType.PARAMETER_INTEGER,
@@ -274,8 +283,6 @@ class SimBridgeNode(Node):
         self.last_command_wall = [0.0] * n
         self.wait_start = 0.0
         self.last_publish = 0.0
-        self.t0 = 0.0
-        self.rt_base_k = 0
         self._log_times: dict[tuple[str, str], float] = {}
         self._n_rejected = 0
         self.counters: dict[str, int] = {k: 0 for k in (
@@ -313,10 +320,10 @@ class SimBridgeNode(Node):
         self._msg_link = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
         self._enc_topics = [(common.motor_encoder_topic(j), common.link_encoder_topic(j))
                             for j in self.names]
-        if self.mode == "lockstep":
-            self.timer = self.create_timer(0.01, self._lockstep_tick)
-        else:
-            self.timer = self.create_timer(self.physics.control_period, self._realtime_tick)
+        # real time starts with a warm-up in lockstep (RealtimeControl swaps the timer)
+        self.timer = self.create_timer(0.01, self._lockstep_tick)
+        self.realtime = RealtimeControl(self, int(warmup)) if self.mode == "realtime" else None
+        self.latency = LatencyLog()
         self.status_timer = self.create_timer(0.5, self.publish_status)
         self.rejoin = RejoinControl(self)
         self.get_logger().info(
@@ -374,6 +381,7 @@ class SimBridgeNode(Node):
         else:
             self.counters["samples_published"] += 1
             self.wait_start = now
+            self.latency.published(self.k, now)
 
     def _publish_truth(self, ns: int) -> None:
         g = self.physics.ground_truth()
@@ -420,6 +428,15 @@ class SimBridgeNode(Node):
         st.values.append(KeyValue(key="faults", value=json.dumps(self.faults)))
         st.values.append(KeyValue(key="sim_time", value=repr(
             common.ns_to_seconds(self.stamp_ns))))
+        lat = self.latency.summary()
+        st.values += [KeyValue(key=f"latency_{k}_us", value=repr(lat[k]))
+                      for k in ("p50", "p99", "max")]
+        if self.finished:
+            st.values.append(KeyValue(key="latency_histogram",
+                                      value=json.dumps(self.latency.histogram())))
+        if self.realtime is not None:
+            st.values.append(KeyValue(key="warmup_cycles", value=str(
+                self.realtime.warmed_k if not self.realtime.warming else self.k)))
         arr.status = [st]
         return arr
 
@@ -490,10 +507,10 @@ class SimBridgeNode(Node):
         if self.braked[i]:
             self.rejoin.braked_command(i, ns, value)
             return
-        if self.mode == "lockstep":
+        if self.realtime is None or self.realtime.warming:
             self._lockstep_command(i, ns, value)
         else:
-            self._realtime_command(i, ns, value)
+            self.realtime.command(i, ns, value)
 
     # -----------------------------------------------------------------------------------------
     # Safe state
@@ -528,6 +545,7 @@ class SimBridgeNode(Node):
             return
         self.cmd[i] = value
         self.got[i] = True
+        self.latency.arrived(self.k, time.monotonic())
         self.counters["commands_accepted"] += 1
         if self._all_answered():
             self._advance_lockstep()
@@ -542,6 +560,8 @@ class SimBridgeNode(Node):
         self.got = [False] * self.n
         self._publish_sample()
         self._check_duration()
+        if self.realtime is not None and not self.finished:
+            self.realtime.after_lockstep_step()
 
     def _step_physics(self, tau: np.ndarray) -> bool:
         """Apply ``tau`` (n,) and step one control period; False (and finished) on divergence."""
@@ -564,9 +584,10 @@ class SimBridgeNode(Node):
     def _start(self) -> None:
         self.started = True
         now = time.monotonic()
-        self.t0 = now
         self.last_command_wall = [now] * self.n
         self._publish_sample()
+        if self.realtime is not None:
+            self.realtime.after_lockstep_step()     # warmup_cycles 0: the wall clock at once
 
     def _recorder_ready(self) -> bool:
         """Every published topic has its recorder (and each encoder topic its module too)."""
@@ -610,77 +631,6 @@ class SimBridgeNode(Node):
                 return
         if now - self.last_publish >= REPUBLISH_PERIOD:
             self._publish_sample(republish=True)
-
-    # -----------------------------------------------------------------------------------------
-    # Real time
-
-    def _realtime_command(self, i: int, ns: int, value: float) -> None:
-        current = self.stamp_ns
-        if ns > current:
-            self._reject(i, "future", f"stamp {ns} ns is after the latest sample {current} ns")
-            return
-        if ns == self.held_ns[i]:
-            self.counters["duplicates"] += 1
-            return
-        if ns < self.held_ns[i]:
-            self._reject(i, "stale", f"stamp {ns} ns is older than the command held "
-                                     f"({self.held_ns[i]} ns)")
-            return
-        if ns < current:
-            self.counters["late"] += 1
-        self.cmd[i] = value
-        self.held_ns[i] = ns
-        self.last_command_wall[i] = time.monotonic()
-        self.counters["commands_accepted"] += 1
-
-    def _realtime_tick(self) -> None:
-        if self.finished:
-            return
-        now = time.monotonic()
-        if not self.started:
-            self._start()
-            self.rt_base_k = 0
-            return
-        for i in range(self.n):
-            if self.braked[i]:
-                continue
-            limit = self.startup_timeout if self.held_ns[i] < 0 else self.command_timeout
-            if now - self.last_command_wall[i] > limit:
-                self._engage_safe_state(i, f"no command within {limit:g} s")
-        due = int((now - self.t0) / self.physics.control_period) + self.rt_base_k - self.k
-        if due > MAX_CATCH_UP:
-            self.counters["overruns"] += due - MAX_CATCH_UP
-            self.rt_base_k -= due - MAX_CATCH_UP
-            due = MAX_CATCH_UP
-        for _ in range(due):
-            self._advance_realtime()
-            if self.finished:
-                return
-
-    def _advance_realtime(self) -> None:
-        current = self.stamp_ns
-        tau = np.zeros(self.n)
-        for i in range(self.n):
-            if self.braked[i]:
-                continue
-            if self.held_ns[i] != current:
-                self.counters["missing"] += 1
-                # Watchdog: a command that answers a sample older than max_command_age is
-                # worse than none (a controller acting on stale samples destabilizes the
-                # drive), so the module goes to its safe state.
-                if self.held_ns[i] >= 0 and self.max_command_age_ns > 0 and \
-                        current - self.held_ns[i] > self.max_command_age_ns:
-                    self._engage_safe_state(
-                        i, f"its commands answer samples more than "
-                           f"{self.max_command_age_ns / 1e6:g} ms old")
-                    continue
-            if self.held_ns[i] >= 0:
-                tau[i] = self.cmd[i]
-                self.applied_ns[i] = self.held_ns[i]
-        if not self._step_physics(tau):
-            return
-        self._publish_sample()
-        self._check_duration()
 
     # -----------------------------------------------------------------------------------------
     # End

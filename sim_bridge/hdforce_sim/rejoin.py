@@ -100,7 +100,7 @@ class RejoinControl:
         b.safe_state.remove(joint)
         now = time.monotonic()
         b.last_command_wall[i] = now
-        if b.mode == "lockstep":
+        if b.realtime is None or b.realtime.warming:     # lockstep (or the warm-up)
             b.got[i] = self.answer_ns[i] == b.stamp_ns
             b.cmd[i] = self.answer_value[i]
         else:

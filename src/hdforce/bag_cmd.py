@@ -239,7 +239,7 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
     from hdforce import ros_common as common
     from hdforce.bag import BagReader
     from hdforce.config import load_config, parse_config, read_yaml
-    from hdforce.evaluation import compute_metrics, plot_run
+    from hdforce.evaluation import compute_metrics, plot_latency, plot_run
     from hdforce.nodes.graph import FaultLog, parse_brakes
     from hdforce.nodes.run_monitor import (
         KEY_BASELINE_PATH,
@@ -312,7 +312,8 @@ def report_from_bag(bag_path: Path, out: Path, *, window: tuple[float, float] | 
     metrics["calibration_file"] = calibration
     metrics["bag"] = str(bag_path)
     out.mkdir(parents=True, exist_ok=True)
-    metrics["figures"] = [str(p) for p in plot_run(config, record, out)]
+    metrics["figures"] = [str(p) for p in [*plot_run(config, record, out),
+                                           *plot_latency(loop, out)]]
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
     return metrics
 

@@ -286,3 +286,36 @@ def plot_run(config: Config, record: RunRecord, out_dir: Path, prefix: str = "")
         [(record.joint_torque, "r--", "true"), (record.tau_hat, "b-", "estimated (eq. 14)")],
         out_dir / f"{prefix}torque_estimate.png"))
     return paths
+
+
+def plot_latency(loop: Mapping[str, Any], out_dir: Path, prefix: str = "") -> list[Path]:
+    """The command-latency histogram of a real-time run (``loop.latency_histogram``: bin edges
+    in µs and counts, from the bridge); no figure for a lockstep run or without a histogram.
+    Returns the PNG paths written (0 or 1)."""
+    hist = loop.get("latency_histogram")
+    if loop.get("mode") != "realtime" or not isinstance(hist, Mapping):
+        return []
+    edges = np.asarray(hist.get("edges_us", []), dtype=float)
+    counts = np.asarray(hist.get("counts", []), dtype=float)
+    if edges.size != counts.size + 1 or counts.size == 0:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    ax.stairs(counts, edges, fill=True, alpha=0.7)
+    ax.set_xscale("log")
+    ax.set_xlabel("command latency: arrival at the bridge minus sample publication (µs)")
+    ax.set_ylabel("commands")
+    lat = loop.get("latency_us", {})
+    ax.set_title(f"p50 {lat.get('p50', math.nan):.0f} µs, p99 {lat.get('p99', math.nan):.0f} µs, "
+                 f"max {lat.get('max', math.nan):.0f} µs; late {loop.get('late_commands', 0)}")
+    ax.grid(True, alpha=0.3, which="both")
+    path = out_dir / f"{prefix}command_latency.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]

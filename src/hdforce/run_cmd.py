@@ -75,7 +75,7 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
     parameters for every module (and for the free-space baseline they use).
     """
     from hdforce.controller_gains import gains_for
-    from hdforce.evaluation import compute_metrics, plot_run
+    from hdforce.evaluation import compute_metrics, plot_latency, plot_run
     from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
 
@@ -128,7 +128,8 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
     metrics["baseline_file"] = str(baseline) if baseline else None
     metrics["calibration_file"] = str(calibration) if calibration else None
     metrics["bag"] = str(bag_path) if bag_path else None
-    metrics["figures"] = [str(p) for p in plot_run(config, result.record, out)]
+    metrics["figures"] = [str(p) for p in [*plot_run(config, result.record, out),
+                                           *plot_latency(result.loop, out)]]
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str) + "\n")
     return metrics
 

@@ -247,6 +247,33 @@ class CpuMeter:
         return out
 
 
+def latency_figures(status: dict[str, str]) -> dict[str, Any]:
+    """``latency_us`` {p50, p99, max} (command arrival minus sample publication, wall clock, µs),
+    ``late_commands`` and, in real time, ``warmup_cycles``, from the bridge's ``/sim/status``;
+    ``latency_histogram`` (``edges_us``, ``counts``) when the final status has it."""
+    import json
+
+    def num(key: str) -> float:
+        try:
+            return float(status.get(key, "nan"))
+        except ValueError:
+            return math.nan
+
+    out: dict[str, Any] = {
+        "latency_us": {k: num(f"latency_{k}_us") for k in ("p50", "p99", "max")},
+        "late_commands": _int(status.get("late")),
+    }
+    if "warmup_cycles" in status:
+        out["warmup_cycles"] = _int(status.get("warmup_cycles"))
+    try:
+        hist = json.loads(status.get("latency_histogram", "null"))
+    except ValueError:
+        hist = None
+    if isinstance(hist, dict):
+        out["latency_histogram"] = hist
+    return out
+
+
 def parse_brakes(status: dict[str, str]) -> list[dict[str, Any]]:
     """The bridge's brakes from its ``/sim/status`` values (key ``faults``, JSON)."""
     import json
@@ -593,6 +620,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
             "missed_commands": missed,
             "wall_time_s": time.monotonic() - wall0,
             "cpu_us_per_cycle": cpu.per_cycle(config.simulation.control_period),
+            **latency_figures(status),
             "bridge_counters": status,
         }
         brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)
