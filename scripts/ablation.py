@@ -140,15 +140,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None,
                    help="markdown file whose table block is replaced (docs/ablation.md)")
     p.add_argument("--json", type=Path, default=None, help="write every cell's figures")
+    p.add_argument("--from-json", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="no runs: build the tables from earlier --json outputs (runs split "
+                        "over processes, e.g. one per configuration)")
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT / "src"))
     sys.path.insert(0, str(ROOT / "sim_bridge"))
     configs = [c for c in args.configs if (ROOT / "config" / f"config_{c}.yaml").exists()]
     for c in set(args.configs) - set(configs):
         print(f"config {c}: config/config_{c}.yaml does not exist: skipped", file=sys.stderr)
-    results = []
+    results: list[dict[str, Any]] = []
     wall0 = time.monotonic()
-    for c in configs:
+    if args.from_json:
+        for path in args.from_json:
+            results += json.loads(path.read_text())
+        configs = [c for c in configs
+                   if any(r["config"].endswith(f"config_{c}.yaml") for r in results)]
+    for c in configs if not args.from_json else []:
         for plant in ("realistic", "ideal"):
             path = ROOT / "config" / ("ideal" if plant == "ideal" else "") / f"config_{c}.yaml"
             for v in VARIANTS:
@@ -165,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines)
     print()
     print(text)
-    print(f"{len(results)} runs in {time.monotonic() - wall0:.0f} s")
+    if args.from_json:
+        print(f"{len(results)} cells read from {len(args.from_json)} file(s)")
+    else:
+        print(f"{len(results)} runs in {time.monotonic() - wall0:.0f} s")
     if args.out is not None:
         write_between_markers(args.out, text)
     if args.json is not None:
