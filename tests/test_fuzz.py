@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hdforce.baseline import FreeSpaceBaseline
@@ -151,7 +151,14 @@ def test_fuzz_bridge_command_handling(context: Any, key_file: Path, keyed: bool)
     bridge = SimBridgeNode(cfg, context=context, node_name=f"fuzz_bridge_{keyed:d}",
                            link_key_file=str(key_file) if keyed else "")
 
+    from sensor_msgs.msg import JointState
+
+    # The accepting path is always reached (explicit examples run first): both modules'
+    # well-formed, signed answers to the first sample. Which random draws reach it varies:
+    # a full-suite CI run drew none (commands_accepted 0) where an isolated run drew some.
     @FUZZ
+    @example(msg=JointState(), joint=0, sign=True, wellformed=True, effort=0.5, stamp=0)
+    @example(msg=JointState(), joint=1, sign=True, wellformed=True, effort=-0.5, stamp=0)
     @given(msg=joint_states(), joint=st.integers(0, 1), sign=st.booleans(),
            wellformed=st.booleans(), effort=st.floats(-1e3, 1e3), stamp=small_stamps)
     def check(msg: Any, joint: int, sign: bool, wellformed: bool, effort: float,
