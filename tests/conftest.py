@@ -86,3 +86,26 @@ def spin_until(executor: Any, done: Callable[[], bool], timeout: float,
 def spin() -> Callable[..., bool]:
     """The :func:`spin_until` helper, as a fixture."""
     return spin_until
+
+
+def offline_baseline(config: Any, duration: float, gains_file: Any) -> Any:
+    """The free-space baseline of ``config`` from the middleware-free loop, saved where
+    :func:`hdforce.nodes.graph.ensure_baseline` keeps it; its path.
+
+    The same law in the same lockstep, without the graph: the torques agree with an in-process
+    graph run's to ~1e-11 N·m (measured) at a fifth of its wall time. Tests whose subject is
+    not the baseline (faults, rejoin, hostile traffic, namespaces) use it;
+    ``tests/test_graph.py`` and ``tests/test_bag_ros.py`` still record theirs through the graph.
+    """
+    from hdforce.closed_loop import simulate
+    from hdforce.gains import load_gains
+    from hdforce.nodes.graph import baseline_from_record, baseline_key, cache_dir
+
+    key = baseline_key(config, duration)
+    path = cache_dir() / "baselines" / f"{config.name}-{key}.npz"
+    if not path.exists():
+        rec = simulate(config, duration, constrained=False,
+                       gains=load_gains(gains_file, config))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        baseline_from_record(config, rec, key).save(path)
+    return path

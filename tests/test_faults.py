@@ -41,14 +41,14 @@ def short_config(tmp_path: Path, command_timeout: float = 3.0) -> Config:
 
 
 def prepare(cfg: Config, tmp_path: Path) -> tuple[Path, Path]:
+    from conftest import offline_baseline
+
     from hdforce.controller_gains import gains_for
     from hdforce.gains import save_gains
-    from hdforce.nodes.graph import ensure_baseline
 
     gains = tmp_path / "gains.yaml"
     save_gains(gains_for(cfg), gains)
-    baseline = ensure_baseline(cfg, DURATION, gains_file=gains, in_process=True,
-                               progress=False, log=lambda s: None)
+    baseline = offline_baseline(cfg, DURATION, gains)
     return gains, baseline
 
 

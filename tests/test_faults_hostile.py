@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ros_env
+from conftest import offline_baseline, ros_env
 
 from hdforce.config import Config, load_config
 
@@ -34,7 +34,6 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
     from hdforce.controller_gains import gains_for
     from hdforce.gains import save_gains
-    from hdforce.nodes.graph import ensure_baseline
 
     tmp = tmp_path_factory.mktemp("hostile")
     old = os.environ.get("HDFORCE_CACHE_DIR")
@@ -45,8 +44,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         cfg = cfg.save(tmp / "config_a.yaml")
         gains = tmp / "gains.yaml"
         save_gains(gains_for(cfg), gains)
-        baseline = ensure_baseline(cfg, DURATION, gains_file=gains, in_process=True,
-                                   progress=False, log=lambda s: None)
+        baseline = offline_baseline(cfg, DURATION, gains)
         clean = run(cfg, gains, baseline, tmp / "clean")
     finally:
         if old is None:

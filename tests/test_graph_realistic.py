@@ -26,9 +26,11 @@ def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.mark.e2e
 def test_realistic_plant_across_processes(tmp_path: Path) -> None:
+    from conftest import offline_baseline
+
     from hdforce.controller_gains import gains_for
     from hdforce.gains import save_gains
-    from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
+    from hdforce.nodes.graph import RunOptions, run_graph
 
     # A loaded 2-core box can stall a process for a second: 10 s still catches a dead module.
     cfg = load_config("config/config_a.yaml").with_overrides(
@@ -38,8 +40,7 @@ def test_realistic_plant_across_processes(tmp_path: Path) -> None:
     duration = 1.5
     gains = tmp_path / "gains.yaml"
     save_gains(gains_for(cfg), gains)
-    baseline = ensure_baseline(cfg, duration, gains_file=gains, progress=False,
-                               log=lambda s: None)
+    baseline = offline_baseline(cfg, duration, gains)   # test_graph.py records one by graph
     result = run_graph(RunOptions(config=cfg, duration=duration, gains_file=gains,
                                   baseline_file=baseline, bag_path=tmp_path / "bag",
                                   progress=False, log_dir=tmp_path / "logs"))

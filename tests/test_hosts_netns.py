@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ros_env
+from conftest import offline_baseline, ros_env
 
 from hdforce.config import Config, load_config
 
@@ -33,7 +33,6 @@ pytestmark = pytest.mark.skipif(os.geteuid() != 0, reason="ip netns needs root")
 def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     from hdforce.controller_gains import gains_for
     from hdforce.gains import save_gains
-    from hdforce.nodes.graph import ensure_baseline
 
     tmp = tmp_path_factory.mktemp("netns")
     old = os.environ.get("HDFORCE_CACHE_DIR")
@@ -44,8 +43,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         cfg = cfg.save(tmp / "config_a.yaml")
         gains = tmp / "gains.yaml"
         save_gains(gains_for(cfg), gains)
-        baseline = ensure_baseline(cfg, DURATION, gains_file=gains, in_process=True,
-                                   progress=False, log=lambda s: None)
+        baseline = offline_baseline(cfg, DURATION, gains)
     finally:
         if old is None:
             os.environ.pop("HDFORCE_CACHE_DIR", None)

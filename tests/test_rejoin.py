@@ -93,19 +93,20 @@ def test_enable_is_refused_while_the_module_is_not_answering(ros_context: Any,
 @pytest.mark.timeout(900)
 def test_kill_brake_rejoin_enable_recovers(tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    from conftest import offline_baseline
+
     from hdforce.baseline import FreeSpaceBaseline
     from hdforce.closed_loop import simulate
     from hdforce.controller_gains import gains_for
     from hdforce.evaluation import compute_metrics, reference_series
     from hdforce.gains import load_gains, save_gains
-    from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
+    from hdforce.nodes.graph import RunOptions, run_graph
 
     monkeypatch.setenv("HDFORCE_CACHE_DIR", str(tmp_path / "cache"))
     cfg = short_config(tmp_path)
     gains = tmp_path / "gains.yaml"
     save_gains(gains_for(cfg), gains)
-    baseline = ensure_baseline(cfg, DURATION, gains_file=gains, in_process=True,
-                               progress=False, log=lambda s: None)
+    baseline = offline_baseline(cfg, DURATION, gains)
     clean = simulate(cfg, DURATION, baseline=FreeSpaceBaseline.load(baseline),
                      gains=load_gains(gains, cfg))
     result = run_graph(RunOptions(config=cfg, duration=DURATION, gains_file=gains,
