@@ -194,6 +194,16 @@ class SimBridgeNode(Node):
             raise _param_error(name, f"must be a string, got {value!r}")
         return value
 
+    def _declare_int(self, name: str, default: int, description: str, lo: int,
+                     hi: int) -> int:
+        """An integer parameter in [lo, hi]; a bad value is a one-line ConfigError."""
+        value = self.declare_parameter(name, default, ParameterDescriptor(
+            name=name, type=ParameterType.PARAMETER_INTEGER, description=description,
+            integer_range=[IntegerRange(from_value=lo, to_value=hi, step=1)])).value
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise _param_error(name, f"must be an integer in [{lo}, {hi}], got {value!r}")
+        return value
+
     def _setup(self, config: Config | None, constrained: bool, seed: int | None,
                link_key: bytes | None = None) -> None:
         D, S, B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_STRING,
@@ -219,21 +229,12 @@ class SimBridgeNode(Node):
             "wall seconds to wait for the first command of every module", D, 1e-6)
         self.publish_ground_truth: bool = self._declare(
             "publish_ground_truth", True, "publish /sim/* ground truth", B)
-        warmup = self.declare_parameter(
-            "warmup_cycles", 100, ParameterDescriptor(
-                name="warmup_cycles", type=ParameterType.PARAMETER_INTEGER,
-                description="real time: samples stepped in lockstep (every module answered) "
-                            "before the wall clock starts",
-                integer_range=[IntegerRange(from_value=0, to_value=100000, step=1)])).value
-        decimation = self.declare_parameter(
-            "truth_decimation", 1, ParameterDescriptor(
-                name="truth_decimation", type=ParameterType.PARAMETER_INTEGER,
-                description="publish /sim/* ground truth every N samples (real-time runs on a "
-                            "small machine: less load on the recorder)",
-                integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)])).value
-        if isinstance(decimation, bool) or not isinstance(decimation, int) or decimation < 1:
-            raise _param_error("truth_decimation", f"must be an integer >= 1, got {decimation!r}")
-        self.truth_decimation: int = decimation
+        warmup = self._declare_int(
+            "warmup_cycles", 100, "real time: samples stepped in lockstep (every module "
+            "answered) before the wall clock starts", 0, 100000)
+        self.truth_decimation: int = self._declare_int(
+            "truth_decimation", 1, "publish /sim/* ground truth every N samples (real-time "
+            "runs on a small machine: less load on the recorder)", 1, 1000)
         max_age = self._declare(
             "max_command_age", 0.02, "real time: a module whose held command answers a sample "
             "older than this (simulation s) goes to the safe state; 0 = never",
@@ -322,7 +323,7 @@ class SimBridgeNode(Node):
                             for j in self.names]
         # real time starts with a warm-up in lockstep (RealtimeControl swaps the timer)
         self.timer = self.create_timer(0.01, self._lockstep_tick)
-        self.realtime = RealtimeControl(self, int(warmup)) if self.mode == "realtime" else None
+        self.realtime = RealtimeControl(self, warmup) if self.mode == "realtime" else None
         self.latency = LatencyLog()
         self.status_timer = self.create_timer(0.5, self.publish_status)
         self.rejoin = RejoinControl(self)
