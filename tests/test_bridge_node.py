@@ -657,6 +657,13 @@ def test_latency_log_against_numpy() -> None:
     assert h["edges_us"] == pytest.approx(list(HISTOGRAM_EDGES_US), abs=1e-3)  # rounded
     assert sum(h["counts"]) == 40
     assert LatencyLog().summary()["count"] == 0
+    # the latest `capacity` figures are kept, oldest first
+    small = LatencyLog(ring=8, capacity=5)
+    for k in range(7):
+        small.published(k, 0.0)
+        small.arrived(k, 1e-6 * (k + 1))
+    assert small.count == 7
+    assert small.samples_us == pytest.approx([3.0, 4.0, 5.0, 6.0, 7.0])
 
 
 def test_status_reports_latency(ros_context: Context) -> None:
@@ -666,6 +673,9 @@ def test_status_reports_latency(ros_context: Context) -> None:
         bridge._start()
         bridge._on_command(0, common.effort_message(0, "joint1", 0.01))
         bridge._on_command(1, common.effort_message(0, "joint2", 0.01))   # both: a step
+        running = {kv.key for kv in bridge.status_message().status[0].values}
+        assert "latency_p50_us" not in running       # computed once, in the final status
+        bridge.finish()
         values = {kv.key: kv.value for kv in bridge.status_message().status[0].values}
         assert 0.0 <= float(values["latency_p50_us"]) <= float(values["latency_max_us"])
         assert bridge.latency.summary()["count"] == 2

@@ -429,10 +429,10 @@ class SimBridgeNode(Node):
         st.values.append(KeyValue(key="faults", value=json.dumps(self.faults)))
         st.values.append(KeyValue(key="sim_time", value=repr(
             common.ns_to_seconds(self.stamp_ns))))
-        lat = self.latency.summary()
-        st.values += [KeyValue(key=f"latency_{k}_us", value=repr(lat[k]))
-                      for k in ("p50", "p99", "max")]
-        if self.finished:
+        if self.finished:   # percentiles over up to 1e6 figures: not on every status
+            lat = self.latency.summary()
+            st.values += [KeyValue(key=f"latency_{k}_us", value=repr(lat[k]))
+                          for k in ("p50", "p99", "max")]
             st.values.append(KeyValue(key="latency_histogram",
                                       value=json.dumps(self.latency.histogram())))
         if self.realtime is not None:

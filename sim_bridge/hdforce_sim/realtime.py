@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import time
-from array import array
 from typing import Any
 
 import numpy as np
@@ -40,17 +39,24 @@ MAX_CATCH_UP = 5
 class LatencyLog:
     """Wall-clock latency of accepted commands: arrival minus their sample's publication.
 
+    Storage is allocated once: the latest ``capacity`` latencies are kept (a ring), so a run of
+    any length holds at most ``capacity`` figures (8 MB at the default) and recording one is
+    O(1). :meth:`summary` and :meth:`histogram` are over those.
+
     Parameters
     ----------
     ring : int
         How many recent samples' publication times are kept.
+    capacity : int
+        How many latencies are kept (the latest).
     """
 
-    def __init__(self, ring: int = RING) -> None:
+    def __init__(self, ring: int = RING, capacity: int = 1_000_000) -> None:
         self.ring = ring
         self._k = np.full(ring, -1, dtype=np.int64)
         self._wall = np.zeros(ring)
-        self.samples_us = array("d")
+        self._lat = np.zeros(capacity)
+        self.count = 0            # latencies recorded so far (the ring keeps the latest)
 
     def published(self, k: int, wall: float) -> None:
         """Sample ``k`` was published at monotonic wall time ``wall`` (s)."""
@@ -65,14 +71,24 @@ class LatencyLog:
         if k < 0 or self._k[j] != k:
             return None
         lat = 1e6 * (wall - float(self._wall[j]))
-        self.samples_us.append(lat)
+        self._lat[self.count % self._lat.size] = lat
+        self.count += 1
         return lat
+
+    @property
+    def samples_us(self) -> np.ndarray:
+        """The latencies kept (µs), oldest first once the ring has wrapped."""
+        n = self._lat.size
+        if self.count <= n:
+            return self._lat[:self.count]
+        i = self.count % n
+        return np.concatenate((self._lat[i:], self._lat[:i]))
 
     def summary(self) -> dict[str, float]:
         """``p50``, ``p99``, ``max`` (µs) and ``count``; NaN figures without any command."""
-        if not self.samples_us:
+        x = self.samples_us
+        if x.size == 0:
             return {"p50": math.nan, "p99": math.nan, "max": math.nan, "count": 0}
-        x = np.frombuffer(self.samples_us, dtype=np.float64)
         p50, p99 = np.percentile(x, [50.0, 99.0])
         return {"p50": round(float(p50), 1), "p99": round(float(p99), 1),
                 "max": round(float(x.max()), 1), "count": int(x.size)}
@@ -80,10 +96,8 @@ class LatencyLog:
     def histogram(self) -> dict[str, list[float] | list[int]]:
         """Counts over :data:`HISTOGRAM_EDGES_US` (below the first edge and above the last are
         folded into the end bins)."""
-        x = np.frombuffer(self.samples_us, dtype=np.float64) if self.samples_us else \
-            np.zeros(0)
         edges = np.asarray(HISTOGRAM_EDGES_US)
-        counts, _ = np.histogram(np.clip(x, edges[0], edges[-1]), bins=edges)
+        counts, _ = np.histogram(np.clip(self.samples_us, edges[0], edges[-1]), bins=edges)
         return {"edges_us": [round(e, 3) for e in HISTOGRAM_EDGES_US],
                 "counts": [int(c) for c in counts]}
 
