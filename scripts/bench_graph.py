@@ -10,7 +10,11 @@ Prints, in one run:
   by a JointState, the project's executor on both sides, ``hdforce.ros_common.make_executor``):
   the floor a lockstep cycle through DDS is compared against;
 * the CPU time per control cycle of every process of each lockstep run (``/proc``, startup
-  excluded: ``loop.cpu_us_per_cycle`` of ``metrics.json``).
+  excluded: ``loop.cpu_us_per_cycle`` of ``metrics.json``), and for the run across processes
+  its parts in each loop node's main thread (``hdforce.cpu_parts``, thread CPU time): the
+  bridge's executor, take (commands), physics, publish (samples and ground truth) and timers,
+  each module's executor, take (encoder halves), law and publish (command and telemetry).
+  What a process spends beyond its main thread's parts is the middleware's threads.
 
 ``--json`` prints one JSON object instead. ``HDFORCE_EXECUTOR=single`` runs everything
 (nodes and ping-pong) on rclpy's ``SingleThreadedExecutor`` for comparison.
@@ -128,7 +132,8 @@ def lockstep(duration: float, in_process: bool) -> dict[str, Any]:
                                    progress=False, log=lambda s: None)
         r = run_graph(RunOptions(config=cfg, duration=duration, in_process=in_process,
                                  gains_file=gains, baseline_file=baseline,
-                                 bag_path=Path(tmp) / "bag", progress=False))
+                                 bag_path=Path(tmp) / "bag", progress=False,
+                                 log_dir=Path(tmp) / "logs", cpu_parts=not in_process))
     return dict(r.loop)
 
 
@@ -160,11 +165,16 @@ def main(argv: list[str] | None = None) -> int:
         out[f"{key}_cycles_per_s"] = round(cycles_per_s, 1)
         out[f"{key}_missed_commands"] = loop["missed_commands"]
         out[f"{key}_cpu_us_per_cycle"] = loop.get("cpu_us_per_cycle", {})
+        if "cpu_parts_us" in loop:
+            out[f"{key}_cpu_parts_us"] = loop["cpu_parts_us"]
         where = "one process, one executor" if in_process else "one process per node"
         say(f"lockstep config a, {where}: real-time factor {rtf:.3f} "
             f"({cycles_per_s:,.0f} control cycles/s; {loop['cycles']} cycles, "
             f"{loop['missed_commands']} missed); CPU per cycle (µs): "
             + ", ".join(f"{k} {v:.0f}" for k, v in out[f"{key}_cpu_us_per_cycle"].items()))
+        for proc, parts in loop.get("cpu_parts_us", {}).items():
+            say(f"  {proc} main thread, µs per cycle: "
+                + ", ".join(f"{k} {v:.0f}" for k, v in parts.items()))
     out["lockstep_over_pingpong"] = round(out["lockstep_cycles_per_s"] / rate, 3)
     say(f"lockstep across processes / ping-pong: {out['lockstep_over_pingpong']:.3f}")
     out["load_average_after"] = round(os.getloadavg()[0], 2)

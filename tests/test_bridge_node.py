@@ -681,3 +681,76 @@ def test_status_reports_latency(ros_context: Context) -> None:
         assert bridge.latency.summary()["count"] == 2
     finally:
         bridge.destroy_node()
+
+
+@pytest.mark.parametrize("takes_loop", [True, False])
+def test_recorder_wait_matches_what_the_recorder_takes(ros_context: Context,
+                                                       takes_loop: bool) -> None:
+    """An evaluation-only recorder (real time: no encoder topics) is enough when the bridge is
+    told so; a bridge that expects the loop topics recorded too keeps waiting for them."""
+    from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    cfg = load_config(CONFIG_A)
+    bridge = SimBridgeNode(cfg, context=ros_context, wait_for_recorder=True,
+                           publish_ground_truth=False, recorder_takes_loop=takes_loop)
+    peer = Node("evaluation_recorder", context=ros_context)
+    try:
+        peer.create_subscription(Clock, common.CLOCK_TOPIC, lambda m: None, common.TRUTH_QOS)
+        peer.create_subscription(DiagnosticArray, common.STATUS_TOPIC, lambda m: None,
+                                 common.TRUTH_QOS)
+        for j in cfg.joint_names:          # the modules' subscriptions, nothing more
+            for topic in (common.motor_encoder_topic(j), common.link_encoder_topic(j)):
+                peer.create_subscription(JointState, topic, lambda m: None,
+                                         common.CONTROL_QOS)
+        ex = make_executor(ros_context, [bridge, peer])
+        matched = spin_until(ex, lambda: all(p.get_subscription_count() >= 1 for p in (
+            *bridge.pub_motor, *bridge.pub_link, bridge.pub_clock, bridge.pub_status)), 10.0)
+        assert matched
+        assert bridge._recorder_ready() is (not takes_loop)
+    finally:
+        peer.destroy_node()
+        bridge.destroy_node()
+
+
+def test_a_malformed_command_is_rejected_and_counted(ros_context: Context) -> None:
+    """Bytes on a command topic that are not a JointState: one rejection, nothing applied."""
+    cfg = load_config(CONFIG_A)
+    bridge = SimBridgeNode(cfg, context=ros_context, publish_ground_truth=False)
+    try:
+        bridge._start()
+        bridge._on_command(0, b"\x00\x01\x00\x00\x05")
+        assert bridge.counters["rejected_malformed"] == 1 and not bridge.got[0]
+        bridge._on_command(0, common.effort_message(0, "joint1", 0.01))
+        assert bridge.got[0]
+    finally:
+        bridge.destroy_node()
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_cpu_parts_in_the_final_status(ros_context: Context, enabled: bool) -> None:
+    """With ``cpu_parts`` the final status carries µs per cycle of each part of the bridge's
+    main thread; the physics and the publishing are never free. Without it, none."""
+    from hdforce_sim.bridge_node import BRIDGE_PARTS
+
+    cfg = load_config(CONFIG_A)
+    bridge = SimBridgeNode(cfg, context=ros_context, cpu_parts=enabled)
+    try:
+        bridge._start()
+        for k in range(20):
+            bridge._on_command(0, common.effort_message(k * PERIOD_NS, "joint1", 0.01))
+            bridge._on_command(1, common.effort_message(k * PERIOD_NS, "joint2", 0.02))
+        assert bridge.k == 20
+        bridge.finish()
+        values = {kv.key: kv.value for kv in bridge.status_message().status[0].values}
+        parts = {k[4:-3]: float(v) for k, v in values.items()
+                 if k.startswith("cpu_") and k.endswith("_us")}
+        if enabled:
+            assert set(parts) == set(BRIDGE_PARTS)
+            assert parts["physics"] > 0 and parts["publish"] > 0
+            assert all(v >= 0 for v in parts.values())
+        else:
+            assert parts == {}
+    finally:
+        bridge.destroy_node()

@@ -157,6 +157,26 @@ def test_rejections_keep_the_last_safe_state(ros_context: Any, baseline_file: Pa
     bridge.node.destroy_node()
 
 
+def test_bytes_that_are_no_joint_state_are_rejected(ros_context: Any,
+                                                   baseline_file: Path) -> None:
+    """The encoder subscriptions are raw (hdforce.wire): junk on the topic is counted as
+    malformed and touches nothing; the next real sample is answered."""
+    from conftest import spin_until
+
+    node, bridge, ex = _setup(ros_context, baseline_file)
+    bridge.send(1_000_000, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: len(bridge.commands) == 1, 5.0)
+    steps = node.law.steps
+    bridge.motor.publish(b"\x00\x01\x00\x00\x01\x02")        # raw bytes, not a JointState
+    assert spin_until(ex, lambda: node.counters.malformed == 1, 5.0)
+    assert node.law.steps == steps and len(bridge.commands) == 1
+    bridge.send(2_000_000, N + 0.01, 1.0)
+    assert spin_until(ex, lambda: len(bridge.commands) == 2, 5.0)
+    assert bridge.commands[1][0] == 2_000_000 and node.law.steps == steps + 1
+    node.destroy_node()
+    bridge.node.destroy_node()
+
+
 def test_configure_fails_with_one_line_for_unknown_joint(ros_context: Any) -> None:
     from rclpy.lifecycle import TransitionCallbackReturn
 

@@ -5,8 +5,12 @@ Usage::
     hdforce-sim-bridge --config config/config_a.yaml [--mode lockstep|realtime]
                        [--duration SIM_S] [--command-timeout WALL_S]
                        [--startup-timeout WALL_S] [--no-ground-truth] [--free-space]
-                       [--link-key-file KEY]
+                       [--link-key-file KEY] [--sched-fifo P] [--cpus CPUS]
                        [--ros-args -p name:=value ...]
+
+``--sched-fifo P`` and ``--cpus CPUS`` ask for a SCHED_FIFO priority and a CPU set
+(:mod:`hdforce.scheduling`), applied before rclpy starts where the OS permits; where it does not,
+one line says so and the bridge runs on with the default scheduler.
 
 Exit status: 0 when ``duration`` is reached or on SIGINT/SIGTERM (node destroyed, context shut
 down); 2 on a bad configuration or parameter, printed as one line on stderr (no traceback);
@@ -23,8 +27,12 @@ from collections.abc import Sequence
 from types import FrameType
 from typing import Any, NoReturn
 
-from hdforce.errors import HdforceError, first_line
-from hdforce.ros_common import ensure_local_discovery, make_executor
+from hdforce.scheduling import single_threaded_math
+
+single_threaded_math()   # before numpy is imported (hdforce.scheduling.MATH_THREADS_ENV)
+from hdforce.errors import HdforceError, first_line  # noqa: E402
+from hdforce.ros_common import ensure_local_discovery, make_executor  # noqa: E402
+from hdforce.scheduling import add_scheduling_arguments, apply_from_args  # noqa: E402
 
 
 class _Parser(argparse.ArgumentParser):
@@ -48,11 +56,15 @@ def _parser() -> argparse.ArgumentParser:
                    help="publish /sim/* ground truth every N samples")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start only when a recorder subscribes to every topic")
+    p.add_argument("--recorder-evaluation-only", action="store_true",
+                   help="with --wait-for-recorder: the recorder takes only the evaluation "
+                        "topics (not the encoders), as in a real-time run")
     p.add_argument("--free-space", action="store_true",
                    help="simulate without the constraint (free-space baseline runs)")
     p.add_argument("--link-key-file",
                    help="the run's link key: accept only commands tagged with it and tag the "
                         "encoder samples (docs/threat_model.md)")
+    add_scheduling_arguments(p)
     return p
 
 
@@ -66,6 +78,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     full = list(sys.argv if argv is None else ["hdforce-sim-bridge", *argv])
     args = _parser().parse_args(remove_ros_args(full)[1:])
+    try:   # before rclpy.init: the middleware's threads inherit the policy
+        for line in apply_from_args(args, "sim_bridge"):
+            print(f"hdforce-sim-bridge: {line}", file=sys.stderr)
+    except HdforceError as exc:
+        print(f"hdforce-sim-bridge: {exc}", file=sys.stderr)
+        return 2
     stop = {"requested": False}
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -93,6 +111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             params["truth_decimation"] = args.truth_decimation
         if args.wait_for_recorder:
             params["wait_for_recorder"] = True
+        if args.recorder_evaluation_only:
+            params["recorder_takes_loop"] = False
         if args.no_ground_truth:
             params["publish_ground_truth"] = False
         if args.link_key_file:

@@ -84,8 +84,10 @@ from sensor_msgs.msg import JointState
 
 from hdforce import ros_common as common
 from hdforce.config import Config, load_config
+from hdforce.cpu_parts import CpuParts
 from hdforce.errors import ConfigError, SimulationError
 from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
+from hdforce.wire import JointStateFields, JointStateTemplate, WireError
 from hdforce_sim.physics import Physics
 from hdforce_sim.realtime import LatencyLog, RealtimeControl
 from hdforce_sim.rejoin import RejoinControl
@@ -98,8 +100,13 @@ LOG_THROTTLE = 2.0
 #: Lockstep with every module braked: most steps per watchdog tick (keeps signals responsive).
 MAX_FREE_STEPS = 200
 
+#: The parts of the bridge's work per cycle (hdforce.cpu_parts): the executor between callbacks,
+#: taking the commands, stepping the physics, publishing the sample (and the ground truth), and
+#: the wall-clock/lockstep timers' own bookkeeping.
+BRIDGE_PARTS = ("executor", "take", "physics", "publish", "timers")
+
 REJECT_REASONS = ("wrong_joint", "bad_length", "non_finite", "stale", "future",
-                  "unauthenticated")
+                  "unauthenticated", "malformed")
 
 
 def _param_error(name: str, problem: str) -> ConfigError:
@@ -246,9 +253,16 @@ class SimBridgeNode(Node):
         if link_key is None and key_file:
             link_key = read_key_file(key_file)
         self.auth: LinkAuth | None = LinkAuth(link_key) if link_key is not None else None
+        self.cpu = CpuParts(BRIDGE_PARTS, enabled=self._declare(
+            "cpu_parts", False, "measure the thread CPU time of take, physics, publish and the "
+            "timers per cycle (hdforce.cpu_parts; in the final /sim/status)", B))
         self.wait_for_recorder: bool = self._declare(
             "wait_for_recorder", False, "before the first sample, wait (up to startup_timeout) "
             "until a recorder subscribes to every published topic", B)
+        self.recorder_takes_loop: bool = self._declare(
+            "recorder_takes_loop", True, "with wait_for_recorder: the recorder subscribes to "
+            "the encoder topics too (false: it takes only the evaluation topics, as in a "
+            "real-time run)", B)
         dt = self._declare("physics_dt", 0.0, "integrator step (s); 0 = from the config", D, 0.0)
         period = self._declare("control_period", 0.0,
                                "control period (s); 0 = from the config", D, 0.0)
@@ -312,13 +326,20 @@ class SimBridgeNode(Node):
         self.subs = [
             self.create_subscription(JointState, common.effort_command_topic(j),
                                      self._command_callback(i), BOUND_QOS,
-                                     event_callbacks=common.QUIET_SUBSCRIPTION)
+                                     event_callbacks=common.QUIET_SUBSCRIPTION, raw=True)
             for i, j in enumerate(self.names)]
         self._cmd_topics = [common.effort_command_topic(j) for j in self.names]
-        # Preallocated messages (the stamp and values are rewritten each sample)
+        # Preallocated messages: the encoder readings are CDR templates (hdforce.wire) whose
+        # stamp, values and tag are rewritten in place each sample; the bytes are published.
         self._clock_msg = Clock()
-        self._msg_motor = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
-        self._msg_link = [common.encoder_message(0, j, 0.0, 0.0) for j in self.names]
+        tagged = self.auth is not None
+        n_vel = [1 if v else 0 for v in self.physics.publishes_velocity]
+        self._tpl_motor = [JointStateTemplate([j], 1, n_vel[i], tagged=tagged)
+                           for i, j in enumerate(self.names)]
+        self._tpl_link = [JointStateTemplate([j], 1, n_vel[i], tagged=tagged)
+                          for i, j in enumerate(self.names)]
+        self._msg_motor = [t.current() for t in self._tpl_motor]
+        self._msg_link = [t.current() for t in self._tpl_link]
         self._enc_topics = [(common.motor_encoder_topic(j), common.link_encoder_topic(j))
                             for j in self.names]
         # real time starts with a warm-up in lockstep (RealtimeControl swaps the timer)
@@ -348,26 +369,34 @@ class SimBridgeNode(Node):
     def _publish_sample(self, republish: bool = False) -> None:
         """Publish the current sample; ``republish`` resends the very same messages (no new
         ``Physics.sample()``: that would draw new encoder noise and break determinism)."""
+        outer = self.cpu.switch("publish")
+        try:
+            self._publish_sample_parts(republish)
+        finally:
+            self.cpu.switch(outer)
+
+    def _publish_sample_parts(self, republish: bool) -> None:
         if not republish:
             ns = self.stamp_ns
             s = self.physics.sample()
             ma, mv = s.motor_angle.tolist(), s.motor_velocity.tolist()
             la, lv = s.link_angle.tolist(), s.link_velocity.tolist()
             with_velocity = self.physics.publishes_velocity
+            sec, nanosec = divmod(ns, common.NS_PER_S)
+            auth = self.auth
             for i in range(self.n):
-                # Preallocated messages (rclpy serializes at publish, so reuse is safe).
                 # Angles only, unless the ideal reproduction asks for the true velocities.
-                m = self._msg_motor[i]
-                common.set_stamp(m.header.stamp, ns)
-                m.position = [ma[i]]
-                m.velocity = [mv[i]] if with_velocity[i] else []
-                m = self._msg_link[i]
-                common.set_stamp(m.header.stamp, ns)
-                m.position = [la[i]]
-                m.velocity = [lv[i]] if with_velocity[i] else []
-                if self.auth is not None:
-                    self.auth.sign(self._msg_motor[i], self._enc_topics[i][0])
-                    self.auth.sign(m, self._enc_topics[i][1])
+                joint = self._tpl_motor[i].names
+                pos_m, vel_m = (ma[i],), ((mv[i],) if with_velocity[i] else ())
+                pos_l, vel_l = (la[i],), ((lv[i],) if with_velocity[i] else ())
+                tag_m = tag_l = None
+                if auth is not None:
+                    tag_m = auth.tag_fields(self._enc_topics[i][0], sec, nanosec, joint,
+                                            pos_m, vel_m, ())
+                    tag_l = auth.tag_fields(self._enc_topics[i][1], sec, nanosec, joint,
+                                            pos_l, vel_l, ())
+                self._msg_motor[i] = self._tpl_motor[i].fill(ns, pos_m, vel_m, tag=tag_m)
+                self._msg_link[i] = self._tpl_link[i].fill(ns, pos_l, vel_l, tag=tag_l)
             common.set_stamp(self._clock_msg.clock, ns)
         for i in range(self.n):
             self.pub_motor[i].publish(self._msg_motor[i])
@@ -430,6 +459,8 @@ class SimBridgeNode(Node):
         st.values.append(KeyValue(key="sim_time", value=repr(
             common.ns_to_seconds(self.stamp_ns))))
         if self.finished:   # percentiles over up to 1e6 figures: not on every status
+            st.values += [KeyValue(key=f"cpu_{k}_us", value=repr(v))
+                          for k, v in self.cpu.per_cycle_us(self.counters["steps"]).items()]
             lat = self.latency.summary()
             st.values += [KeyValue(key=f"latency_{k}_us", value=repr(lat[k]))
                           for k in ("p50", "p99", "max")]
@@ -462,11 +493,12 @@ class SimBridgeNode(Node):
         self.counters[f"rejected_{reason}"] += 1
         self._log_reject(self.names[i], reason, detail)
 
-    def _command_callback(self, i: int) -> Callable[[JointState], None]:
-        def one(msg: JointState) -> None:
+    def _command_callback(self, i: int) -> Callable[[bytes | JointState], None]:
+        def one(msg: bytes | JointState) -> None:
             self._on_command(i, msg)
 
-        def callback(msg: JointState) -> None:
+        def callback(msg: bytes | JointState) -> None:
+            outer = self.cpu.switch("take")
             before = self._n_rejected
             self._on_command(i, msg)
             if self._n_rejected != before:
@@ -474,16 +506,17 @@ class SimBridgeNode(Node):
                 # outrun the executor and evict the module's command (only then: draining on
                 # every command stalled the lockstep loop in the in-process tests).
                 drain(self.subs[i], one)
+            self.cpu.switch(outer)
         return callback
 
-    def _validate(self, i: int, msg: JointState) -> float | None:
+    def _validate(self, i: int, msg: JointStateFields) -> float | None:
         """The saturated motor torque of a well-formed command, or None (rejected, counted)."""
         joint = self.names[i]
-        if self.auth is not None and not self.auth.verify(msg, self._cmd_topics[i]):
+        if self.auth is not None and not self.auth.verify_fields(msg, self._cmd_topics[i]):
             self._reject(i, "unauthenticated", "no valid tag of the module's link key")
             return None
-        if len(msg.name) != 1 or msg.name[0] != joint:
-            self._reject(i, "wrong_joint", f"name {list(msg.name)!r}, expected [{joint!r}]")
+        if len(msg.names) != 1 or msg.names[0] != joint:
+            self._reject(i, "wrong_joint", f"name {list(msg.names)!r}, expected [{joint!r}]")
             return None
         if len(msg.effort) != 1:
             self._reject(i, "bad_length", f"effort has {len(msg.effort)} values, expected 1")
@@ -498,13 +531,20 @@ class SimBridgeNode(Node):
             x = lim if x > 0 else -lim
         return x
 
-    def _on_command(self, i: int, msg: JointState) -> None:
+    def _on_command(self, i: int, raw: bytes | JointState) -> None:
+        """A command of module ``i``: its CDR bytes (the subscription is raw), or a message
+        object (tests)."""
         if self.finished:
+            return
+        try:
+            msg = JointStateFields.of(raw)
+        except WireError as exc:
+            self._reject(i, "malformed", str(exc))
             return
         value = self._validate(i, msg)
         if value is None:
             return
-        ns = common.stamp_ns(msg)
+        ns = msg.stamp_ns
         if self.braked[i]:
             self.rejoin.braked_command(i, ns, value)
             return
@@ -566,14 +606,17 @@ class SimBridgeNode(Node):
 
     def _step_physics(self, tau: np.ndarray) -> bool:
         """Apply ``tau`` (n,) and step one control period; False (and finished) on divergence."""
-        self.physics.set_motor_torques(tau)
+        outer = self.cpu.switch("physics")
         try:
+            self.physics.set_motor_torques(tau)
             self.physics.step()
         except SimulationError as exc:
+            self.cpu.switch(outer)
             self.failure = str(exc)
             self.get_logger().error(f"stopping: {exc}")
             self.finish()
             return False
+        self.cpu.switch(outer)
         self.k += 1
         self.counters["steps"] += 1
         return True
@@ -591,16 +634,25 @@ class SimBridgeNode(Node):
             self.realtime.after_lockstep_step()     # warmup_cycles 0: the wall clock at once
 
     def _recorder_ready(self) -> bool:
-        """Every published topic has its recorder (and each encoder topic its module too)."""
+        """Every published topic has its recorder (and each encoder topic its module, plus the
+        recorder unless ``recorder_takes_loop`` is false)."""
         pubs = [self.pub_clock, self.pub_status]
         if self.publish_ground_truth:
             pubs += [self.pub_joint_truth, self.pub_drive_truth, self.pub_drive_parts,
                      self.pub_tau_c, self.pub_f, self.pub_contact, self.pub_ee]
         if any(p.get_subscription_count() < 1 for p in pubs):
             return False
-        return all(p.get_subscription_count() >= 2 for p in [*self.pub_motor, *self.pub_link])
+        need = 2 if self.recorder_takes_loop else 1
+        return all(p.get_subscription_count() >= need for p in [*self.pub_motor, *self.pub_link])
 
     def _lockstep_tick(self) -> None:
+        outer = self.cpu.switch("timers")
+        try:
+            self._lockstep_tick_parts()
+        finally:
+            self.cpu.switch(outer)
+
+    def _lockstep_tick_parts(self) -> None:
         if self.finished:
             return
         if not self.started:

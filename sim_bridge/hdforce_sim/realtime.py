@@ -168,6 +168,13 @@ class RealtimeControl:
 
     def tick(self) -> None:
         """The wall-clock timer: the watchdog, then every control period that is due."""
+        outer = self.bridge.cpu.switch("timers")
+        try:
+            self._tick()
+        finally:
+            self.bridge.cpu.switch(outer)
+
+    def _tick(self) -> None:
         b = self.bridge
         if b.finished:
             return

@@ -33,7 +33,7 @@ import os
 import secrets
 import struct
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -115,11 +115,19 @@ class LinkAuth:
     def tag(self, msg: Any, topic: str) -> str:
         """The hex tag of a sensor_msgs/JointState ``msg`` on ``topic``."""
         s = msg.header.stamp
-        names = "\x00".join(msg.name).encode("utf-8", "surrogatepass")
+        return self.tag_fields(topic, int(s.sec), int(s.nanosec), msg.name, msg.position,
+                               msg.velocity, msg.effort)
+
+    def tag_fields(self, topic: str, sec: int, nanosec: int, names: Sequence[str],
+                   position: Sequence[float], velocity: Sequence[float],
+                   effort: Sequence[float]) -> str:
+        """The hex tag of a JointState given by its fields (the raw CDR path,
+        :mod:`hdforce.wire`); the same tag as :meth:`tag` of the message object."""
+        joined = "\x00".join(names).encode("utf-8", "surrogatepass")
         data = b"".join((
-            topic.encode(), b"\x00", struct.pack("<iI", int(s.sec), int(s.nanosec)),
-            struct.pack("<I", len(names)), names,
-            _floats(msg.position), _floats(msg.velocity), _floats(msg.effort)))
+            topic.encode(), b"\x00", struct.pack("<iI", sec, nanosec),
+            struct.pack("<I", len(joined)), joined,
+            _floats(position), _floats(velocity), _floats(effort)))
         return hashlib.blake2b(data, key=self._key, digest_size=TAG_CHARS // 2).hexdigest()
 
     def sign(self, msg: Any, topic: str) -> None:
@@ -133,6 +141,18 @@ class LinkAuth:
             return False
         try:
             return hmac.compare_digest(got, self.tag(msg, topic))
+        except (struct.error, TypeError, ValueError, OverflowError):
+            return False
+
+    def verify_fields(self, fields: Any, topic: str) -> bool:
+        """:meth:`verify` of a :class:`hdforce.wire.JointStateFields`."""
+        got = fields.frame_id
+        if len(got) != TAG_CHARS:
+            return False
+        try:
+            return hmac.compare_digest(got, self.tag_fields(
+                topic, fields.sec, fields.nanosec, fields.names, fields.position,
+                fields.velocity, fields.effort))
         except (struct.error, TypeError, ValueError, OverflowError):
             return False
 
@@ -151,9 +171,10 @@ def drain(subscription: Any, handle: Callable[[Any], None]) -> int:
     taken = 0
     sub_handle = subscription.handle
     msg_type = subscription.msg_type
+    raw = bool(getattr(subscription, "raw", False))   # bytes for a raw subscription
     while taken < MAX_DRAIN:
         with sub_handle:
-            got = sub_handle.take_message(msg_type, False)
+            got = sub_handle.take_message(msg_type, raw)
         if got is None:
             break
         taken += 1

@@ -68,7 +68,8 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                 kill_at: dict[str, float] | None = None, hosts: str = "localhost",
                 cut_link_at: dict[str, float] | None = None,
                 rejoin: dict[str, tuple[float, float]] | None = None,
-                calibration: Path | None = None) -> dict[str, Any]:
+                calibration: Path | None = None,
+                scheduling: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the task once and write metrics, figures and the bag into ``out``; the metrics.
 
     ``calibration`` (``hdforce identify``'s output) is overlaid on ``config``'s nominal
@@ -105,7 +106,7 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                       storage=storage, progress=progress, log_dir=out / "logs",
                       stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {}),
                       cut_link_at=dict(cut_link_at or {}), rejoin=dict(rejoin or {}),
-                      calibration_file=calibration)
+                      calibration_file=calibration, scheduling=dict(scheduling or {}))
     if hosts == "netns":
         import dataclasses
 
@@ -156,6 +157,26 @@ def _parse_kills(items: list[str], joints: tuple[str, ...], option: str = "--kil
     return out
 
 
+def parse_scheduling(priority: int | None, affinity: list[str],
+                     joints: tuple[str, ...]) -> dict[str, Any]:
+    """The loop nodes' scheduling requests of ``--rt-priority P`` (every loop node: the bridge
+    and each module) and ``--cpu-affinity NODE=CPUS`` (repeatable); a one-line HdforceError
+    when malformed."""
+    from hdforce.scheduling import Scheduling, parse_cpus
+
+    nodes = ("sim_bridge", *joints)
+    cpus: dict[str, tuple[int, ...]] = {}
+    for item in affinity:
+        node, sep, text = item.partition("=")
+        if not sep or node not in nodes:
+            raise HdforceError(f"--cpu-affinity {item!r}: expected NODE=CPUS with NODE one of "
+                               f"{', '.join(nodes)}")
+        cpus[node] = parse_cpus(text)
+    if priority is None and not cpus:
+        return {}
+    return {n: Scheduling(priority, cpus.get(n)) for n in nodes}
+
+
 class _RunCommand:
     def add_parser(self, subparsers: Any) -> None:
         p = subparsers.add_parser("run", help="run the task on the distributed node graph",
@@ -191,6 +212,12 @@ class _RunCommand:
         p.add_argument("--enable-after", type=float, default=1.0, metavar="S",
                        help="with --rejoin-after: call the bridge's /<joint>/enable S "
                             "simulation seconds after the restart (default 1)")
+        p.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                       help="run the bridge and every module with SCHED_FIFO priority P "
+                            "(1-99) where permitted; the recorder stays below")
+        p.add_argument("--cpu-affinity", action="append", default=[], metavar="NODE=CPUS",
+                       help="pin a loop node (sim_bridge or a joint) to CPUS, e.g. "
+                            "sim_bridge=1 (repeatable)")
 
     def run(self, args: argparse.Namespace) -> int:
         _check_duration(args.duration)
@@ -212,6 +239,10 @@ class _RunCommand:
                 raise HdforceError("--rejoin-after needs --kill NODE@T")
             rejoin = {j: (t + args.rejoin_after, t + args.rejoin_after + args.enable_after)
                       for j, t in kill_at.items()}
+        scheduling = parse_scheduling(args.rt_priority, args.cpu_affinity, config.joint_names)
+        if scheduling and args.in_process:
+            raise HdforceError("--rt-priority/--cpu-affinity need one process per node "
+                               "(not --in-process)")
         out = Path(args.out)
         metrics = execute_run(config, args.duration, out, mode=args.mode,
                               in_process=args.in_process,
@@ -219,7 +250,7 @@ class _RunCommand:
                               bag=not args.no_bag, storage=args.storage,
                               progress=not args.quiet, stop_on_fault=args.stop_on_fault,
                               kill_at=kill_at, hosts=args.hosts, cut_link_at=cuts,
-                              rejoin=rejoin,
+                              rejoin=rejoin, scheduling=scheduling,
                               calibration=Path(args.calibration) if args.calibration else None)
         print(summary_table(metrics))
         print(f"metrics: {out / 'metrics.json'}")

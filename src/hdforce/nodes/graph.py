@@ -33,6 +33,7 @@ from hdforce.config import Config
 from hdforce.errors import HdforceError
 from hdforce.evaluation import RunRecord
 from hdforce.ros_common import NS_PER_S, ensure_local_discovery
+from hdforce.scheduling import Scheduling, single_threaded_math
 
 
 class RunError(HdforceError):
@@ -119,6 +120,8 @@ class RunOptions:
     netns: Any = None
     cut_link_at: dict[str, float] = field(default_factory=dict)
     rejoin: dict[str, tuple[float, float]] = field(default_factory=dict)
+    scheduling: dict[str, Scheduling] = field(default_factory=dict)
+    cpu_parts: bool = False
 
     @property
     def recording_decimation(self) -> int:
@@ -210,6 +213,20 @@ def process_cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def process_scheduling(pid: int) -> str:
+    """``SCHED_FIFO 80, CPUs 1`` or ``SCHED_OTHER, CPUs 0,1``: what the OS applies to ``pid``'s
+    main thread (0: this process)."""
+    try:
+        policy = os.sched_getscheduler(pid)
+        cpus = ",".join(str(c) for c in sorted(os.sched_getaffinity(pid)))
+        prio = os.sched_getparam(pid).sched_priority
+    except (AttributeError, OSError):
+        return "unknown"
+    name = "SCHED_FIFO" if policy == os.SCHED_FIFO else (
+        "SCHED_RR" if policy == os.SCHED_RR else "SCHED_OTHER")
+    return f"{name}{f' {prio}' if prio else ''}, CPUs {cpus}"
+
+
 class CpuMeter:
     """CPU time per control cycle of every process of a run, from the first cycle to the last.
 
@@ -223,6 +240,8 @@ class CpuMeter:
     def __init__(self) -> None:
         self.first: dict[str, tuple[int, float]] = {}
         self.last: dict[str, tuple[int, float]] = {}
+        #: Policy and CPU set of each process as the OS reports it (read at its first sample).
+        self.scheduling: dict[str, str] = {}
 
     def sample(self, clock_ns: int, children: list[tuple[str, Any]]) -> None:
         if clock_ns < 0:
@@ -232,7 +251,10 @@ class CpuMeter:
             c = process_cpu_seconds(proc.pid) if proc.poll() is None else None
             if c is not None:
                 now.append((name, c))
+        pids = {name: proc.pid for name, proc in children}
         for name, c in now:
+            if name not in self.first:
+                self.scheduling[name] = process_scheduling(pids.get(name, 0))
             self.first.setdefault(name, (clock_ns, c))
             self.last[name] = (clock_ns, c)
 
@@ -291,7 +313,8 @@ def child_env() -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
-    return env
+    # one math thread per loop process (hdforce.scheduling.MATH_THREADS_ENV)
+    return single_threaded_math(env)
 
 
 class _Progress:
@@ -326,7 +349,11 @@ def _module_args(opts: RunOptions, joint: str) -> list[str]:
         args += ["--baseline", str(opts.baseline_file)]
     if opts.free_space:
         args.append("--free-space")
+    if joint in opts.scheduling:
+        args += opts.scheduling[joint].args()
     args += ["--ros-args", "-p", f"telemetry_decimation:={opts.recording_decimation}"]
+    if opts.cpu_parts:
+        args += ["-p", "cpu_parts:=true"]
     return args
 
 
@@ -346,7 +373,52 @@ def _bridge_args(opts: RunOptions) -> list[str]:
         args += ["--link-key-file", str(opts.link_key_file)]
     if opts.free_space:
         args.append("--free-space")
+    if opts.mode == "realtime":   # the monitor is evaluation-only there (RunMonitor)
+        args.append("--recorder-evaluation-only")
+    if "sim_bridge" in opts.scheduling:
+        args += opts.scheduling["sim_bridge"].args()
+    if opts.cpu_parts:
+        args += ["--ros-args", "-p", "cpu_parts:=true"]
     return args
+
+
+def module_cpu_parts(log: Path) -> dict[str, float] | None:
+    """The ``cpu parts`` figures (µs per sample) of a joint module's last summary line in its
+    log (``JointModuleNode.summary`` with ``cpu_parts``), or None."""
+    import json
+
+    try:
+        text = log.read_text(errors="replace")
+    except OSError:
+        return None
+    marker = "cpu parts (us per sample): "
+    k = text.rfind(marker)
+    if k < 0:
+        return None
+    try:
+        parts = json.loads(text[k + len(marker):].splitlines()[0])
+    except (ValueError, IndexError):
+        return None
+    return parts if isinstance(parts, dict) else None
+
+
+def _with_module_parts(opts: RunOptions, result: RunResult) -> RunResult:
+    """With ``cpu_parts``: ``loop.cpu_parts_us`` per process, the bridge's from its final
+    status, each module's from the summary it logged when it stopped."""
+    if not opts.cpu_parts:
+        return result
+    parts: dict[str, dict[str, float]] = {}
+    bridge = {k[4:-3]: float(v) for k, v in result.status.items()
+              if k.startswith("cpu_") and k.endswith("_us")}
+    if bridge:
+        parts["sim_bridge"] = bridge
+    if opts.log_dir is not None and not opts.in_process:
+        for j in opts.config.joint_names:
+            got = module_cpu_parts(opts.log_dir / f"{j}.log")
+            if got is not None:
+                parts[j] = got
+    result.loop["cpu_parts_us"] = parts
+    return result
 
 
 def run_graph(opts: RunOptions) -> RunResult:
@@ -358,7 +430,7 @@ def run_graph(opts: RunOptions) -> RunResult:
         A node failed to start, a child died before the end, or no sample was recorded.
     """
     if opts.netns is None:
-        return _run_graph(opts)
+        return _with_module_parts(opts, _run_graph(opts))
     if opts.in_process:
         raise RunError("separate hosts (netns) need one process per node, not --in-process")
     if opts.probe is not None:
@@ -480,7 +552,8 @@ def _run_graph(opts: RunOptions) -> RunResult:
                         Parameter("telemetry_decimation", value=opts.recording_decimation),
                         Parameter("link_key_file", value=str(opts.link_key_file or "")),
                         Parameter("calibration_file",
-                                  value=str(opts.calibration_file or ""))])
+                                  value=str(opts.calibration_file or "")),
+                        Parameter("cpu_parts", value=opts.cpu_parts)])
                 modules.append(node)            # destroyed in the finally block either way
                 if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                     raise RunError(f"joint module {j} failed to configure: {node.last_error}")
@@ -491,6 +564,8 @@ def _run_graph(opts: RunOptions) -> RunResult:
                                    constrained=not opts.free_space, duration=opts.duration,
                                    startup_timeout=opts.startup_timeout,
                                    wait_for_recorder=True,
+                                   recorder_takes_loop=opts.mode != "realtime",
+                                   cpu_parts=opts.cpu_parts,
                                    truth_decimation=opts.recording_decimation,
                                    link_key_file=str(opts.link_key_file or ""))
             executor.add_node(bridge)
@@ -620,6 +695,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
             "missed_commands": missed,
             "wall_time_s": time.monotonic() - wall0,
             "cpu_us_per_cycle": cpu.per_cycle(config.simulation.control_period),
+            "scheduling": cpu.scheduling,
             **latency_figures(status),
             "bridge_counters": status,
         }

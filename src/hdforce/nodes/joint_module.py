@@ -64,6 +64,7 @@ from hdforce.calibration import apply_calibration
 from hdforce.config import Config, load_config
 from hdforce.control_law import JointModuleLaw, ModuleCommand, ModuleSample, ModuleTelemetry
 from hdforce.controller_gains import gains_for
+from hdforce.cpu_parts import CpuParts
 from hdforce.errors import HdforceError
 from hdforce.gains import load_gains
 from hdforce.link_auth import BOUND_QOS, LinkAuth, drain, read_key_file
@@ -76,12 +77,15 @@ from hdforce.ros_common import (
     TRUTH_QOS,
     brake_topic,
     effort_command_topic,
-    effort_message,
     link_encoder_topic,
     motor_encoder_topic,
-    set_stamp,
     stamp_ns,
 )
+from hdforce.wire import JointStateFields, JointStateTemplate, WireError
+
+#: The parts of a module's work per sample (hdforce.cpu_parts): the executor between callbacks,
+#: taking and pairing the encoder halves, the law, publishing the command and telemetry.
+MODULE_PARTS = ("executor", "take", "law", "publish")
 
 
 def telemetry_topic(joint: str) -> str:
@@ -100,10 +104,11 @@ class RejectCounters:
     repeated: int = 0
     law_errors: int = 0
     unauthenticated: int = 0
+    malformed: int = 0
 
     def total(self) -> int:
         return (self.non_finite + self.backwards + self.missing_partner + self.wrong_joint
-                + self.unauthenticated)
+                + self.unauthenticated + self.malformed)
 
 
 class JointModuleNode(LifecycleNode):  # type: ignore[misc]
@@ -150,6 +155,10 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self.declare_parameter("link_key_file", "", ParameterDescriptor(
             description="The run's link key (hex, owner-only file): encoder samples must carry "
                         "the bridge's tag and commands are tagged; empty: no authentication"))
+        self.declare_parameter("cpu_parts", False, ParameterDescriptor(
+            description="Measure the thread CPU time of take, law and publish per sample "
+                        "(hdforce.cpu_parts; in the summary line; 2.5 us per reading)",
+            read_only=True))
         self.declare_parameter("rejoin", False, ParameterDescriptor(
             description="Join a running graph: hold (bumpless) until the bridge releases the "
                         "module's brake", read_only=True))
@@ -163,9 +172,10 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._motor: tuple[int, float, float] | None = None
         self._link: tuple[int, float, float] | None = None
         self._last_ns = -1
-        self._last_cmd_msg: JointState | None = None
+        self._last_cmd_msg: bytes | None = None
         self._last_torque = 0.0
-        self._tele_msg: JointState | None = None
+        self._cmd_tpl: JointStateTemplate | None = None
+        self._tele_tpl: JointStateTemplate | None = None
         self._tele_every = 1
         self._active = False
         self._subs: list[Any] = []
@@ -178,6 +188,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._hold = False
         self._release_ns = -1
         self.held_samples = 0
+        self.cpu = CpuParts(MODULE_PARTS, enabled=bool(self.get_parameter("cpu_parts").value))
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -232,11 +243,13 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._topics = (motor_encoder_topic(joint), link_encoder_topic(joint),
                         effort_command_topic(joint))
         # BOUND_QOS, not SENSOR_QOS (depth 1): a foreign flood must not evict the real sample.
+        # raw=True: the CDR bytes, read by hdforce.wire (a third of the cost of a message
+        # object at 1 kHz).
         self._subs = [
             self.create_subscription(JointState, motor_encoder_topic(joint), self._on_motor,
-                                     BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+                                     BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION, raw=True),
             self.create_subscription(JointState, link_encoder_topic(joint), self._on_link,
-                                     BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION),
+                                     BOUND_QOS, event_callbacks=QUIET_SUBSCRIPTION, raw=True),
         ]
         if self.get_parameter("rejoin").value:
             self._subs.append(self.create_subscription(
@@ -249,9 +262,10 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             event_callbacks=QUIET_PUBLISHER)
         self._tele_pub = self.create_lifecycle_publisher(
             JointState, telemetry_topic(joint), TRUTH_QOS, event_callbacks=QUIET_PUBLISHER)
-        tele = JointState()
-        tele.name = list(ModuleTelemetry.field_names())
-        self._tele_msg = tele
+        tagged = self._auth is not None
+        self._cmd_tpl = JointStateTemplate([joint], n_effort=1, tagged=tagged)
+        tele_names = list(ModuleTelemetry.field_names())
+        self._tele_tpl = JointStateTemplate(tele_names, n_position=len(tele_names))
         self.get_logger().info(
             f"configured {joint}: law {config.controller.law}, gamma {gains.gamma:.3f}, "
             f"force control {'on' if self.law.force_control else 'off'}")
@@ -266,6 +280,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._hold = bool(self.get_parameter("rejoin").value)
         self._release_ns = -1
         self._active = True
+        self.cpu.reset()
         return super().on_activate(state)  # type: ignore[no-any-return]
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
@@ -295,22 +310,26 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         return (f"{self.joint}: answered {self.answered} samples; rejected non-finite "
                 f"{c.non_finite}, backwards {c.backwards}, missing partner "
                 f"{c.missing_partner}, wrong joint {c.wrong_joint}, unauthenticated "
-                f"{c.unauthenticated}; repeated {c.repeated}; held {self.held_samples}")
+                f"{c.unauthenticated}, malformed {c.malformed}; repeated {c.repeated}; held "
+                f"{self.held_samples}"
+                + (f"; cpu parts (us per sample): "
+                   f"{self.cpu.json(self.answered + self.held_samples)}"
+                   if self.cpu.enabled else ""))
 
     # ------------------------------------------------------------------------- samples
 
-    def _read(self, msg: JointState) -> tuple[int, float, float] | None:
-        if len(msg.name) != 1 or msg.name[0] != self.joint:
+    def _read(self, msg: JointStateFields) -> tuple[int, float, float] | None:
+        if len(msg.names) != 1 or msg.names[0] != self.joint:
             self.counters.wrong_joint += 1
             self.get_logger().warning(
-                f"rejected encoder message for joint {list(msg.name)} on {self.joint}'s topic",
+                f"rejected encoder message for joint {list(msg.names)} on {self.joint}'s topic",
                 throttle_duration_sec=1.0)
             return None
         pos = msg.position[0] if len(msg.position) == 1 else math.nan
         vel = msg.velocity[0] if len(msg.velocity) == 1 else math.nan
-        return stamp_ns(msg), float(pos), float(vel)
+        return msg.stamp_ns, float(pos), float(vel)
 
-    def _on_motor(self, msg: JointState) -> None:
+    def _on_motor(self, msg: bytes | JointState) -> None:
         before = self.counters.total()
         self._on_half(msg, motor=True)
         if self.counters.total() != before and self._subs:
@@ -318,24 +337,39 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             # outrun the executor and evict the bridge's sample
             drain(self._subs[0], self._on_motor_drained)
 
-    def _on_link(self, msg: JointState) -> None:
+    def _on_link(self, msg: bytes | JointState) -> None:
         before = self.counters.total()
         self._on_half(msg, motor=False)
         if self.counters.total() != before and self._subs:
             drain(self._subs[1], self._on_link_drained)
 
-    def _on_motor_drained(self, msg: JointState) -> None:
+    def _on_motor_drained(self, msg: bytes | JointState) -> None:
         self._on_half(msg, motor=True)
 
-    def _on_link_drained(self, msg: JointState) -> None:
+    def _on_link_drained(self, msg: bytes | JointState) -> None:
         self._on_half(msg, motor=False)
 
-    def _on_half(self, msg: JointState, motor: bool) -> None:
-        """Store one encoder half; a newer half while the other side still waits on an older
-        stamp means that older sample lost its partner."""
+    def _on_half(self, raw: bytes | JointState, motor: bool) -> None:
+        """Store one encoder half (its CDR bytes, or a message object in tests); a newer half
+        while the other side still waits on an older stamp means that older sample lost its
+        partner."""
         if not self._active:
             return
-        if self._auth is not None and not self._auth.verify(
+        outer = self.cpu.switch("take")
+        try:
+            self._take_half(raw, motor)
+        finally:
+            self.cpu.switch(outer)
+
+    def _take_half(self, raw: bytes | JointState, motor: bool) -> None:
+        try:
+            msg = JointStateFields.of(raw)
+        except WireError as exc:
+            self.counters.malformed += 1
+            self.get_logger().warning(f"{self.joint}: rejected an encoder message: {exc}",
+                                      throttle_duration_sec=1.0)
+            return
+        if self._auth is not None and not self._auth.verify_fields(
                 msg, self._topics[0] if motor else self._topics[1]):
             self.counters.unauthenticated += 1
             now = time.monotonic()
@@ -413,11 +447,13 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             # by stamp, not by arrival: the brake state may overtake a lagging module's
             # queued samples. The bridge applies the answer to the release sample r itself,
             # so sample r is answered held too and the law runs from r + 1 on.
+            outer = self.cpu.switch("law")
             if self._hold or ns <= self._release_ns:
                 self.held_samples += 1
                 cmd = self.law.resync(sample, self._period)
             else:
                 cmd = self.law.update(sample, self._period)
+            self.cpu.switch(outer)
         except (ValueError, ArithmeticError) as exc:
             # e.g. a reference that cannot reach the surface: hold the last safe torque
             self.counters.law_errors += 1
@@ -426,22 +462,28 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 f"torque {self._last_torque:.6g} N·m", throttle_duration_sec=1.0)
             self._publish_command(ns, self._last_torque)
             return
+        outer = self.cpu.switch("publish")
         self._publish_command(ns, cmd.motor_torque)
         self._last_torque = cmd.motor_torque
         self.answered += 1
         if self._tele_every and (ns // self._period_ns) % self._tele_every == 0:
             self._publish_telemetry(ns, cmd)
+        self.cpu.switch(outer)
 
     def _publish_command(self, ns: int, torque: float) -> None:
-        msg = effort_message(ns, self.joint, torque)
+        tpl = self._cmd_tpl
+        assert tpl is not None
+        effort = (torque,)
+        tag = None
         if self._auth is not None:
-            self._auth.sign(msg, self._topics[2])
-        self._last_cmd_msg = msg
-        self._cmd_pub.publish(msg)
+            sec, nanosec = divmod(ns, NS_PER_S)
+            tag = self._auth.tag_fields(self._topics[2], sec, nanosec, tpl.names, (), (),
+                                        effort)
+        data = tpl.fill(ns, effort=effort, tag=tag)
+        self._last_cmd_msg = data
+        self._cmd_pub.publish(data)
 
     def _publish_telemetry(self, ns: int, cmd: ModuleCommand) -> None:
-        tele = self._tele_msg
-        assert tele is not None
-        set_stamp(tele.header.stamp, ns)
-        tele.position = cmd.telemetry.values()
-        self._tele_pub.publish(tele)
+        tpl = self._tele_tpl
+        assert tpl is not None
+        self._tele_pub.publish(tpl.fill(ns, position=cmd.telemetry.values()))

@@ -2,7 +2,7 @@
 
     hdforce-joint-module --config CONFIG --joint joint1 [--gains G.yaml] [--baseline B.npz]
                          [--free-space] [--no-autostart] [--link-key-file KEY] [--rejoin]
-                         [--calibration CALIBRATION.yaml]
+                         [--calibration CALIBRATION.yaml] [--sched-fifo P] [--cpus CPUS]
                          [--ros-args ...]
 
 By default the node configures and activates itself; ``--no-autostart`` leaves it unconfigured
@@ -11,7 +11,9 @@ config, gains_file, baseline_file, free_space, telemetry_decimation, rejoin,
 calibration_file). Exits 0 on SIGINT/SIGTERM (at the latest 10 s after it, even when the
 shutdown hangs; at once on a second signal), 2 with one line when the configuration, gains,
 baseline or calibration are bad. ``--rejoin``: join a running graph
-(:mod:`hdforce.nodes.joint_module`, "Brake and rejoin").
+(:mod:`hdforce.nodes.joint_module`, "Brake and rejoin"). ``--sched-fifo P``/``--cpus CPUS``: a
+SCHED_FIFO priority and CPU set where the OS permits (:mod:`hdforce.scheduling`; one line where
+not, and the module runs on with the default scheduler); a malformed value exits 2.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ from types import FrameType
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hdforce.scheduling import single_threaded_math
+
+    single_threaded_math()   # before numpy is imported (hdforce.scheduling.MATH_THREADS_ENV)
     import rclpy
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.logging import LoggingSeverity  # type: ignore[attr-defined]
@@ -33,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     from hdforce.errors import first_line
     from hdforce.nodes.joint_module import JointModuleNode
     from hdforce.ros_common import ensure_local_discovery, make_executor
+    from hdforce.scheduling import SchedulingError, add_scheduling_arguments, apply_from_args
 
     args_in = sys.argv[1:] if argv is None else argv
     ros_args: list[str] = []
@@ -57,12 +63,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rejoin", action="store_true",
                         help="join a running graph: synchronize on its samples, hold "
                              "(bumpless) until the bridge's /<joint>/enable releases the brake")
+    add_scheduling_arguments(parser)
     args = parser.parse_args(args_in)
     if args.joint and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", args.joint):
         print(f"hdforce-joint-module: --joint {args.joint!r}: a joint name is letters, digits "
               f"and _ starting with a letter (it names ROS topics)", file=sys.stderr)
         return 2
 
+    try:   # before rclpy.init: the middleware's threads inherit the policy
+        for line in apply_from_args(args, args.joint or "joint module"):
+            print(f"hdforce-joint-module: {line}", file=sys.stderr)
+    except SchedulingError as exc:
+        print(f"hdforce-joint-module: {exc}", file=sys.stderr)
+        return 2
     ensure_local_discovery()
     rclpy.init(args=["hdforce-joint-module", *ros_args],
                signal_handler_options=SignalHandlerOptions.NO)
