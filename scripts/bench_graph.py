@@ -12,7 +12,8 @@ Prints, in one run:
 * the CPU time per control cycle of every process of each lockstep run (``/proc``, startup
   excluded: ``loop.cpu_us_per_cycle`` of ``metrics.json``), and for the run across processes
   its parts in each loop node's main thread (``hdforce.cpu_parts``, thread CPU time): the
-  bridge's executor, take (commands), physics, publish (samples and ground truth) and timers,
+  bridge's executor, take (commands), physics, publish (reading and publishing the sample and
+  the ground truth) and timers,
   each module's executor, take (encoder halves), law and publish (command and telemetry).
   What a process spends beyond its main thread's parts is the middleware's threads.
 

@@ -43,7 +43,7 @@ def _same(fields: JointStateFields, msg: JointState) -> None:
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.integers(-2**31, 2**31 - 1), st.integers(0, 2**32 - 1), st.text(max_size=40).filter(
+@given(st.integers(-2**31, 2**31 - 1), st.integers(0, 10**9 - 1), st.text(max_size=40).filter(
     lambda s: "\x00" not in s), names_st, floats_st, floats_st, floats_st)
 @example(3, 5, "a" * 32, ["joint1"], [], [], [1.5])
 @example(0, 0, "", [], [], [], [])
@@ -129,3 +129,22 @@ def test_tag_of_fields_is_the_tag_of_the_message() -> None:
     assert not auth.verify_fields(fields, "/joint1/link_encoder")
     tampered = JointStateFields(4, 5, fields.frame_id, ("joint2",), (0.26,), (), ())
     assert not auth.verify_fields(tampered, "/joint2/link_encoder")
+
+
+def test_a_stamp_past_a_second_of_nanoseconds_is_a_wire_error() -> None:
+    good = encode_joint_state(JointStateFields(2**31 - 1, 999_999_999, "", ("j",), (), (), ()))
+    assert decode_joint_state(good).nanosec == 999_999_999
+    bad = bytearray(good)
+    struct.pack_into("<I", bad, 8, 1_000_000_000)
+    with pytest.raises(WireError, match="nanosec 1000000000 is not below 1e9"):
+        decode_joint_state(bytes(bad))
+    # rclpy writes such a stamp without complaint: the reader is where it is caught
+    with pytest.raises(WireError, match="not below 1e9"):
+        decode_joint_state(serialize_message(_message(0, 2**32 - 1, "", ["j"], [], [], [])))
+
+
+def test_a_tagged_template_never_reuses_the_last_tag() -> None:
+    tpl = JointStateTemplate(["j"], 1, tagged=True)
+    tpl.fill(0, (1.0,), tag="a" * 32)
+    with pytest.raises(ValueError, match="needs the tag of every sample"):
+        tpl.fill(1_000_000, (2.0,))

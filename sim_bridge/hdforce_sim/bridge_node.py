@@ -499,14 +499,16 @@ class SimBridgeNode(Node):
 
         def callback(msg: bytes | JointState) -> None:
             outer = self.cpu.switch("take")
-            before = self._n_rejected
-            self._on_command(i, msg)
-            if self._n_rejected != before:
-                # Foreign traffic: take the rest of the queue now, so that a flood cannot
-                # outrun the executor and evict the module's command (only then: draining on
-                # every command stalled the lockstep loop in the in-process tests).
-                drain(self.subs[i], one)
-            self.cpu.switch(outer)
+            try:
+                before = self._n_rejected
+                self._on_command(i, msg)
+                if self._n_rejected != before:
+                    # Foreign traffic: take the rest of the queue now, so that a flood cannot
+                    # outrun the executor and evict the module's command (only then: draining
+                    # on every command stalled the lockstep loop in the in-process tests).
+                    drain(self.subs[i], one)
+            finally:
+                self.cpu.switch(outer)
         return callback
 
     def _validate(self, i: int, msg: JointStateFields) -> float | None:
@@ -611,12 +613,12 @@ class SimBridgeNode(Node):
             self.physics.set_motor_torques(tau)
             self.physics.step()
         except SimulationError as exc:
-            self.cpu.switch(outer)
             self.failure = str(exc)
             self.get_logger().error(f"stopping: {exc}")
             self.finish()
             return False
-        self.cpu.switch(outer)
+        finally:
+            self.cpu.switch(outer)
         self.k += 1
         self.counters["steps"] += 1
         return True
@@ -627,6 +629,7 @@ class SimBridgeNode(Node):
 
     def _start(self) -> None:
         self.started = True
+        self.cpu.reset()     # building the physics and waiting for the peers is no cycle's
         now = time.monotonic()
         self.last_command_wall = [now] * self.n
         self._publish_sample()

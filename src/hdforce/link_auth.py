@@ -35,9 +35,12 @@ import struct
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hdforce.errors import HdforceError
+
+if TYPE_CHECKING:
+    from hdforce.wire import JointStateFields
 from hdforce.ros_common import reliable_qos
 
 #: Key length (bytes) of a run's link key.
@@ -144,7 +147,7 @@ class LinkAuth:
         except (struct.error, TypeError, ValueError, OverflowError):
             return False
 
-    def verify_fields(self, fields: Any, topic: str) -> bool:
+    def verify_fields(self, fields: JointStateFields, topic: str) -> bool:
         """:meth:`verify` of a :class:`hdforce.wire.JointStateFields`."""
         got = fields.frame_id
         if len(got) != TAG_CHARS:

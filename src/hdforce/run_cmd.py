@@ -23,6 +23,7 @@ from typing import Any
 
 from hdforce.config import Config, load_config
 from hdforce.errors import HdforceError
+from hdforce.scheduling import Scheduling, parse_cpus
 
 
 def _fmt(x: float, scale: float = 1.0, digits: int = 4) -> str:
@@ -69,7 +70,7 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                 cut_link_at: dict[str, float] | None = None,
                 rejoin: dict[str, tuple[float, float]] | None = None,
                 calibration: Path | None = None,
-                scheduling: dict[str, Any] | None = None) -> dict[str, Any]:
+                scheduling: dict[str, Scheduling] | None = None) -> dict[str, Any]:
     """Run the task once and write metrics, figures and the bag into ``out``; the metrics.
 
     ``calibration`` (``hdforce identify``'s output) is overlaid on ``config``'s nominal
@@ -158,12 +159,10 @@ def _parse_kills(items: list[str], joints: tuple[str, ...], option: str = "--kil
 
 
 def parse_scheduling(priority: int | None, affinity: list[str],
-                     joints: tuple[str, ...]) -> dict[str, Any]:
+                     joints: tuple[str, ...]) -> dict[str, Scheduling]:
     """The loop nodes' scheduling requests of ``--rt-priority P`` (every loop node: the bridge
     and each module) and ``--cpu-affinity NODE=CPUS`` (repeatable); a one-line HdforceError
     when malformed."""
-    from hdforce.scheduling import Scheduling, parse_cpus
-
     nodes = ("sim_bridge", *joints)
     cpus: dict[str, tuple[int, ...]] = {}
     for item in affinity:
@@ -171,10 +170,16 @@ def parse_scheduling(priority: int | None, affinity: list[str],
         if not sep or node not in nodes:
             raise HdforceError(f"--cpu-affinity {item!r}: expected NODE=CPUS with NODE one of "
                                f"{', '.join(nodes)}")
-        cpus[node] = parse_cpus(text)
+        try:
+            cpus[node] = parse_cpus(text)
+        except HdforceError as exc:
+            raise HdforceError(f"--cpu-affinity {item!r}: {exc}") from None
     if priority is None and not cpus:
         return {}
-    return {n: Scheduling(priority, cpus.get(n)) for n in nodes}
+    try:
+        return {n: Scheduling(priority, cpus.get(n)) for n in nodes}
+    except HdforceError as exc:
+        raise HdforceError(f"--rt-priority {priority}: {exc}") from None
 
 
 class _RunCommand:

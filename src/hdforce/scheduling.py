@@ -21,6 +21,7 @@ runner itself (monitor, recorder) stays at the default policy, below the loop.
 
 from __future__ import annotations
 
+import argparse
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -74,6 +75,7 @@ class Scheduling:
 
     @property
     def requested(self) -> bool:
+        """True when a priority or a CPU set is asked for."""
         return self.fifo_priority is not None or self.cpus is not None
 
     def args(self) -> list[str]:
@@ -143,7 +145,7 @@ def apply_scheduling(request: Scheduling, who: str) -> list[str]:
         else:
             try:
                 for tid in threads:
-                    os.sched_setaffinity(tid, request.cpus)
+                    _each_thread(os.sched_setaffinity, tid, request.cpus)
                 lines.append(f"{who}: CPU affinity {','.join(map(str, request.cpus))}")
             except OSError as exc:
                 lines.append(f"{who}: CPU affinity {','.join(map(str, request.cpus))} not "
@@ -157,7 +159,7 @@ def apply_scheduling(request: Scheduling, who: str) -> list[str]:
         else:
             try:
                 for tid in threads:
-                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(p))
+                    _each_thread(os.sched_setscheduler, tid, os.SCHED_FIFO, os.sched_param(p))
                 lines.append(f"{who}: SCHED_FIFO priority {p}")
             except PermissionError:
                 lines.append(f"{who}: SCHED_FIFO {p} not permitted (needs CAP_SYS_NICE or an "
@@ -168,6 +170,15 @@ def apply_scheduling(request: Scheduling, who: str) -> list[str]:
     return lines
 
 
+def _each_thread(call: Any, tid: int, *args: Any) -> None:
+    """``call(tid, *args)``, skipping a thread that ended in the meantime. The first thread
+    (the main one) is where a refusal shows, before any other is changed."""
+    try:
+        call(tid, *args)
+    except ProcessLookupError:
+        pass
+
+
 def _available_cpus() -> str:
     try:
         return ",".join(str(c) for c in sorted(os.sched_getaffinity(0)))
@@ -175,17 +186,31 @@ def _available_cpus() -> str:
         return "unknown"
 
 
-def current_policy() -> str:
-    """This thread's policy and priority, e.g. ``SCHED_FIFO 80`` or ``SCHED_OTHER``."""
-    if not hasattr(os, "sched_getscheduler"):
+def current_policy(pid: int = 0) -> str:
+    """The policy and priority of ``pid``'s main thread (0: the calling thread), e.g.
+    ``SCHED_FIFO 80`` or ``SCHED_OTHER``; ``unknown`` where the OS does not say."""
+    try:
+        policy = os.sched_getscheduler(pid)
+        prio = os.sched_getparam(pid).sched_priority
+    except (AttributeError, OSError):
         return "unknown"
-    policy = os.sched_getscheduler(0)
-    if policy == os.SCHED_FIFO:
-        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
-    return {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_RR: "SCHED_RR"}.get(policy, str(policy))
+    names = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO",
+             os.SCHED_RR: "SCHED_RR", os.SCHED_BATCH: "SCHED_BATCH",
+             os.SCHED_IDLE: "SCHED_IDLE"}
+    name = names.get(policy, f"policy {policy}")
+    return f"{name} {prio}" if prio else name
 
 
-def add_scheduling_arguments(parser: Any) -> None:
+def describe(pid: int = 0) -> str:
+    """``SCHED_FIFO 80, CPUs 1``: what the OS applies to ``pid`` (0: the calling thread)."""
+    try:
+        cpus = ",".join(str(c) for c in sorted(os.sched_getaffinity(pid)))
+    except (AttributeError, OSError):
+        cpus = "unknown"
+    return f"{current_policy(pid)}, CPUs {cpus}"
+
+
+def add_scheduling_arguments(parser: argparse.ArgumentParser) -> None:
     """``--sched-fifo P`` and ``--cpus CPUS`` on a loop node's argument parser."""
     parser.add_argument("--sched-fifo", type=int, default=None, metavar="P",
                         help="run with SCHED_FIFO priority P (1-99) where permitted")
@@ -193,13 +218,13 @@ def add_scheduling_arguments(parser: Any) -> None:
                         help="run on these CPUs only, e.g. 1 or 0,1 (where permitted)")
 
 
-def scheduling_from_args(args: Any) -> Scheduling:
+def scheduling_from_args(args: argparse.Namespace) -> Scheduling:
     """The :class:`Scheduling` of parsed ``--sched-fifo``/``--cpus`` (SchedulingError)."""
     cpus = parse_cpus(args.cpus) if args.cpus is not None else None
     return Scheduling(args.sched_fifo, cpus)
 
 
-def apply_from_args(args: Any, who: str) -> list[str]:
+def apply_from_args(args: argparse.Namespace, who: str) -> list[str]:
     """Parse and apply a loop node's scheduling options (SchedulingError when malformed)."""
     request = scheduling_from_args(args)
     return apply_scheduling(request, who) if request.requested else []

@@ -78,7 +78,7 @@ class JointStateFields:
         return self.sec * NS_PER_S + self.nanosec
 
     @classmethod
-    def of(cls, msg: Any) -> JointStateFields:
+    def of(cls, msg: bytes | bytearray | memoryview | Any) -> JointStateFields:
         """The fields of a JointState given as CDR bytes or as an rclpy message object."""
         if isinstance(msg, (bytes, bytearray, memoryview)):
             return decode_joint_state(msg)
@@ -109,12 +109,14 @@ def decode_joint_state(data: bytes | bytearray | memoryview) -> JointStateFields
     u32 = _U32[e]
     try:
         sec, nanosec, length = _STAMP[e].unpack_from(data, _BODY)
+        if nanosec >= NS_PER_S:
+            raise WireError(f"JointState CDR: header.stamp.nanosec {nanosec} is not below 1e9")
         off = _BODY + 12
         frame_id = _string(data, off, length)
         off = _align(off + length, 4)
         (count,) = u32.unpack_from(data, off)
         off += 4
-        if count > n_bytes:
+        if count > (n_bytes - off) // 4:        # each name takes at least its length word
             raise WireError(f"JointState CDR: {count} names in {n_bytes} bytes")
         names = []
         for _ in range(count):
@@ -240,9 +242,13 @@ class JointStateTemplate:
         Raises
         ------
         ValueError
-            A value field of another length than the template's, or a tag given to an
-            untagged template (or of the wrong length).
+            A value field of another length than the template's, a tag given to an untagged
+            template (or of the wrong length), or none given to a tagged one (the previous
+            sample's tag must never go out with new values).
         """
+        if self.tagged and tag is None:
+            raise ValueError("JointStateTemplate: a tagged template needs the tag of every "
+                             "sample it fills")
         buf = self._buf
         sec, nanosec = divmod(ns, NS_PER_S)
         _STAMP_LE.pack_into(buf, _BODY, sec, nanosec)

@@ -34,6 +34,7 @@ from hdforce.errors import HdforceError
 from hdforce.evaluation import RunRecord
 from hdforce.ros_common import NS_PER_S, ensure_local_discovery
 from hdforce.scheduling import Scheduling, single_threaded_math
+from hdforce.scheduling import describe as describe_scheduling
 
 
 class RunError(HdforceError):
@@ -213,20 +214,6 @@ def process_cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def process_scheduling(pid: int) -> str:
-    """``SCHED_FIFO 80, CPUs 1`` or ``SCHED_OTHER, CPUs 0,1``: what the OS applies to ``pid``'s
-    main thread (0: this process)."""
-    try:
-        policy = os.sched_getscheduler(pid)
-        cpus = ",".join(str(c) for c in sorted(os.sched_getaffinity(pid)))
-        prio = os.sched_getparam(pid).sched_priority
-    except (AttributeError, OSError):
-        return "unknown"
-    name = "SCHED_FIFO" if policy == os.SCHED_FIFO else (
-        "SCHED_RR" if policy == os.SCHED_RR else "SCHED_OTHER")
-    return f"{name}{f' {prio}' if prio else ''}, CPUs {cpus}"
-
-
 class CpuMeter:
     """CPU time per control cycle of every process of a run, from the first cycle to the last.
 
@@ -254,7 +241,7 @@ class CpuMeter:
         pids = {name: proc.pid for name, proc in children}
         for name, c in now:
             if name not in self.first:
-                self.scheduling[name] = process_scheduling(pids.get(name, 0))
+                self.scheduling[name] = describe_scheduling(pids.get(name, 0))
             self.first.setdefault(name, (clock_ns, c))
             self.last[name] = (clock_ns, c)
 
@@ -431,6 +418,9 @@ def run_graph(opts: RunOptions) -> RunResult:
     """
     if opts.netns is None:
         return _with_module_parts(opts, _run_graph(opts))
+    if opts.cpu_parts:
+        raise RunError("cpu_parts: not collected across network namespaces (the monitor runs "
+                       "in another process)")
     if opts.in_process:
         raise RunError("separate hosts (netns) need one process per node, not --in-process")
     if opts.probe is not None:

@@ -312,8 +312,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 f"{c.missing_partner}, wrong joint {c.wrong_joint}, unauthenticated "
                 f"{c.unauthenticated}, malformed {c.malformed}; repeated {c.repeated}; held "
                 f"{self.held_samples}"
-                + (f"; cpu parts (us per sample): "
-                   f"{self.cpu.json(self.answered + self.held_samples)}"
+                + (f"; cpu parts (us per sample): {self.cpu.json(self.answered)}"
                    if self.cpu.enabled else ""))
 
     # ------------------------------------------------------------------------- samples
@@ -366,8 +365,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             msg = JointStateFields.of(raw)
         except WireError as exc:
             self.counters.malformed += 1
-            self.get_logger().warning(f"{self.joint}: rejected an encoder message: {exc}",
-                                      throttle_duration_sec=1.0)
+            self.get_logger().warning(
+                f"{self._topics[0] if motor else self._topics[1]}: rejected a message: {exc}",
+                throttle_duration_sec=1.0)
             return
         if self._auth is not None and not self._auth.verify_fields(
                 msg, self._topics[0] if motor else self._topics[1]):
@@ -448,12 +448,14 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             # queued samples. The bridge applies the answer to the release sample r itself,
             # so sample r is answered held too and the law runs from r + 1 on.
             outer = self.cpu.switch("law")
-            if self._hold or ns <= self._release_ns:
-                self.held_samples += 1
-                cmd = self.law.resync(sample, self._period)
-            else:
-                cmd = self.law.update(sample, self._period)
-            self.cpu.switch(outer)
+            try:
+                if self._hold or ns <= self._release_ns:
+                    self.held_samples += 1
+                    cmd = self.law.resync(sample, self._period)
+                else:
+                    cmd = self.law.update(sample, self._period)
+            finally:
+                self.cpu.switch(outer)
         except (ValueError, ArithmeticError) as exc:
             # e.g. a reference that cannot reach the surface: hold the last safe torque
             self.counters.law_errors += 1
@@ -463,12 +465,14 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
             self._publish_command(ns, self._last_torque)
             return
         outer = self.cpu.switch("publish")
-        self._publish_command(ns, cmd.motor_torque)
-        self._last_torque = cmd.motor_torque
-        self.answered += 1
-        if self._tele_every and (ns // self._period_ns) % self._tele_every == 0:
-            self._publish_telemetry(ns, cmd)
-        self.cpu.switch(outer)
+        try:
+            self._publish_command(ns, cmd.motor_torque)
+            self._last_torque = cmd.motor_torque
+            self.answered += 1
+            if self._tele_every and (ns // self._period_ns) % self._tele_every == 0:
+                self._publish_telemetry(ns, cmd)
+        finally:
+            self.cpu.switch(outer)
 
     def _publish_command(self, ns: int, torque: float) -> None:
         tpl = self._cmd_tpl
