@@ -3,8 +3,9 @@
 :class:`RunMonitor` is a :class:`hdforce.nodes.recorder.Recorder` of every topic of the run
 (:func:`run_topics`, subscribed before the bridge starts) that also hands each message to a
 :class:`RunStreams`. ``RunStreams`` is the pure collection of the evaluation streams: it
-deserializes (with rclpy's own serialization) only what the metrics need (the ground truth,
-each module's telemetry, the bridge's status, ``/clock``) and aligns them into a
+decodes only what the metrics need (the ground truth, each module's telemetry, the bridge's
+status, ``/clock``; JointState with :mod:`hdforce.wire`, the rest with rclpy's own
+serialization) and aligns them into a
 :class:`hdforce.evaluation.RunRecord`. ``hdforce report`` feeds the same class from a bag, so a
 report from the bag and the run's own metrics come from one code path. It is an *evaluation*
 node: nothing it reads ever goes back to a controller.
@@ -23,7 +24,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 
 from hdforce import ros_common as common
 from hdforce.bag import encode_blob
@@ -31,6 +31,7 @@ from hdforce.control_law import ModuleTelemetry
 from hdforce.evaluation import RunRecord
 from hdforce.nodes.recorder import Recorder
 from hdforce.nodes.recorder import run_topics as _run_topic_names
+from hdforce.wire import decode_joint_state
 
 #: custom_data keys of a run's bag (see :func:`run_custom_data`).
 KEY_CONFIG_PATH = "hdforce.config_path"
@@ -121,26 +122,25 @@ class RunStreams:
                 self.first_clock_wall_ns = timestamp_ns
             self.last_clock_wall_ns = timestamp_ns
         elif topic == common.JOINT_TRUTH_TOPIC:
-            js = deserialize_message(data, JointState)
-            self.truth[common.stamp_ns(js)] = (list(js.position), list(js.effort),
-                                               list(js.velocity))
+            js = decode_joint_state(data)
+            self.truth[js.stamp_ns] = (list(js.position), list(js.effort), list(js.velocity))
         elif topic == common.CONSTRAINT_FORCE_TOPIC:
             v = deserialize_message(data, Vector3Stamped)
             self.force[common.time_to_ns(v.header.stamp)] = float(v.vector.x)
         elif topic == common.DRIVE_TRUTH_TOPIC:
-            js = deserialize_message(data, JointState)
-            self.drive[common.stamp_ns(js)] = list(js.effort)
+            js = decode_joint_state(data)
+            self.drive[js.stamp_ns] = list(js.effort)
         elif topic == common.DRIVE_PARTS_TOPIC:
-            js = deserialize_message(data, JointState)
-            self.drive_parts[common.stamp_ns(js)] = list(js.position)
+            js = decode_joint_state(data)
+            self.drive_parts[js.stamp_ns] = list(js.position)
         elif topic == common.STATUS_TOPIC:
             arr = deserialize_message(data, DiagnosticArray)
             for st in arr.status:
                 for kv in st.values:
                     self.status[kv.key] = kv.value
         elif topic in self._tele_topics:
-            js = deserialize_message(data, JointState)
-            self.telemetry[self._tele_topics[topic]][common.stamp_ns(js)] = list(js.position)
+            js = decode_joint_state(data)
+            self.telemetry[self._tele_topics[topic]][js.stamp_ns] = list(js.position)
 
     @property
     def wall_span(self) -> float:
@@ -224,9 +224,18 @@ class RunMonitor(Recorder):
                 ("/motor_encoder", "/link_encoder", "/effort_command"))]
         super().__init__(bag_path, storage, topics, custom_data=custom_data,
                          context=context, node_name=node_name)
+        #: Messages recorded but left out of the evaluation (they do not decode).
+        self.undecodable = 0
 
     def on_message(self, topic: str, data: bytes, timestamp_ns: int) -> None:
-        self.streams.feed(topic, data, timestamp_ns)
+        try:
+            self.streams.feed(topic, data, timestamp_ns)
+        except Exception as exc:  # WireError, or rclpy's on bad CDR: recorded, not evaluated
+            self.undecodable += 1
+            self.get_logger().warning(
+                f"{topic}: a message that does not decode ({type(exc).__name__}: {exc}); "
+                f"recorded, left out of the evaluation [{self.undecodable} so far]",
+                throttle_duration_sec=1.0)
 
     @property
     def status(self) -> dict[str, str]:
