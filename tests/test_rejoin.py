@@ -21,7 +21,12 @@ import pytest
 
 from hdforce.config import Config, load_config
 
-DURATION = 4.0
+DURATION = 5.5
+#: Simulation seconds the force error may take, after the release, to return into the clean
+#: run's band. The release itself lands when the restarted process answers, i.e. after a wall
+#: time during which the lockstep runs on with the braked module: measured 1.33-2.18 s. The
+#: run is long enough to see this budget after the latest of those.
+RECOVERY = 2.5
 KILL, RESTART, ENABLE = 0.6, 0.8, 1.2
 
 
@@ -157,4 +162,5 @@ def test_kill_brake_rejoin_enable_recovers(tmp_path: Path,
                                 reference_series(cfg, t[-1:])[0][0]), strict=True)))
     # the ideal plant's encoders are exact, so τ̂ = τ: the hand-over is exact
     assert first == pytest.approx(hold, rel=1e-3)
-    assert np.isfinite(back) and back < DURATION - t[k] - 0.2   # and stays in the band
+    assert t[k] + RECOVERY + 0.2 < DURATION, f"released at {t[k]:.3f} s: too late to see it"
+    assert np.isfinite(back) and back < RECOVERY    # and stays in the band until the end
