@@ -24,7 +24,7 @@ from hdforce.config import Config, load_config
 DURATION = 5.5
 #: Simulation seconds the force error may take, after the release, to return into the clean
 #: run's band. The release itself lands when the restarted process answers, i.e. after a wall
-#: time during which the lockstep runs on with the braked module: measured 1.33-2.18 s. The
+#: time during which the lockstep runs on with the braked module: measured 1.33-2.23 s. The
 #: run is long enough to see this budget after the latest of those.
 RECOVERY = 2.5
 KILL, RESTART, ENABLE = 0.6, 0.8, 1.2
