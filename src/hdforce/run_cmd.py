@@ -70,7 +70,8 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                 cut_link_at: dict[str, float] | None = None,
                 rejoin: dict[str, tuple[float, float]] | None = None,
                 calibration: Path | None = None,
-                scheduling: dict[str, Scheduling] | None = None) -> dict[str, Any]:
+                scheduling: dict[str, Scheduling] | None = None,
+                cpu_parts: bool = False) -> dict[str, Any]:
     """Run the task once and write metrics, figures and the bag into ``out``; the metrics.
 
     ``calibration`` (``hdforce identify``'s output) is overlaid on ``config``'s nominal
@@ -107,7 +108,8 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
                       storage=storage, progress=progress, log_dir=out / "logs",
                       stop_on_fault=stop_on_fault, kill_at=dict(kill_at or {}),
                       cut_link_at=dict(cut_link_at or {}), rejoin=dict(rejoin or {}),
-                      calibration_file=calibration, scheduling=dict(scheduling or {}))
+                      calibration_file=calibration, scheduling=dict(scheduling or {}),
+                      cpu_parts=cpu_parts)
     if hosts == "netns":
         import dataclasses
 
@@ -220,6 +222,10 @@ class _RunCommand:
         p.add_argument("--rt-priority", type=int, default=None, metavar="P",
                        help="run the bridge and every module with SCHED_FIFO priority P "
                             "(1-99) where permitted; the recorder stays below")
+        p.add_argument("--cpu-parts", action="store_true",
+                       help="measure each loop node's CPU per cycle by part (executor, take, "
+                            "law/physics, publish) into metrics.json loop.cpu_parts_us "
+                            "(docs/realtime.md; costs a few µs per cycle)")
         p.add_argument("--cpu-affinity", action="append", default=[], metavar="NODE=CPUS",
                        help="pin a loop node (sim_bridge or a joint) to CPUS, e.g. "
                             "sim_bridge=1 (repeatable)")
@@ -248,6 +254,9 @@ class _RunCommand:
         if scheduling and args.in_process:
             raise HdforceError("--rt-priority/--cpu-affinity need one process per node "
                                "(not --in-process)")
+        if args.cpu_parts and (args.in_process or args.hosts == "netns"):
+            raise HdforceError("--cpu-parts needs one process per node on this host (not "
+                               "--in-process or --hosts netns)")
         out = Path(args.out)
         metrics = execute_run(config, args.duration, out, mode=args.mode,
                               in_process=args.in_process,
@@ -255,7 +264,7 @@ class _RunCommand:
                               bag=not args.no_bag, storage=args.storage,
                               progress=not args.quiet, stop_on_fault=args.stop_on_fault,
                               kill_at=kill_at, hosts=args.hosts, cut_link_at=cuts,
-                              rejoin=rejoin, scheduling=scheduling,
+                              rejoin=rejoin, scheduling=scheduling, cpu_parts=args.cpu_parts,
                               calibration=Path(args.calibration) if args.calibration else None)
         print(summary_table(metrics))
         print(f"metrics: {out / 'metrics.json'}")
