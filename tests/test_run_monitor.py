@@ -44,9 +44,3 @@ def test_monitor_records_but_does_not_evaluate_a_message_that_does_not_decode(
     finally:
         mon.destroy_node()
 
-
-def test_the_release_time_is_the_bridges() -> None:
-    from hdforce.nodes.rejoin_runner import released_at
-
-    assert released_at("joint2 enabled at t = 1.356000000 s", 1.357) == 1356_000_000 / 1e9
-    assert released_at("joint2 is not braked: nothing to release", 1.357) == 1.357

@@ -114,8 +114,7 @@ class RejoinControl:
                 break
         self.publish(i)
         b.get_logger().warning(f"{joint}: enabled at t = {t:.3f} s: brake released")
-        # t to the nanosecond: the runner reads the release's sample from this answer
-        return True, f"{joint} enabled at t = {t:.9f} s"
+        return True, f"{joint} enabled at t = {t:.3f} s"
 
     def _enable_callback(self, i: int) -> Any:
         def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:

@@ -137,46 +137,39 @@ def apply_scheduling(request: Scheduling, who: str) -> list[str]:
         One line per part: what was applied, or why it was not (nothing changed then).
     """
     lines: list[str] = []
-    threads = _threads()
     if request.cpus is not None:
-        if not hasattr(os, "sched_setaffinity"):
-            lines.append(f"{who}: CPU affinity not applied: this platform has no "
-                         f"sched_setaffinity")
-        else:
-            try:
-                for tid in threads:
-                    _each_thread(os.sched_setaffinity, tid, request.cpus)
-                lines.append(f"{who}: CPU affinity {','.join(map(str, request.cpus))}")
-            except OSError as exc:
-                lines.append(f"{who}: CPU affinity {','.join(map(str, request.cpus))} not "
-                             f"applied ({exc.strerror}; this machine has CPUs "
-                             f"{_available_cpus()})")
+        cpus = ",".join(map(str, request.cpus))
+        error = _on_every_thread("sched_setaffinity", request.cpus)
+        lines.append(f"{who}: CPU affinity {cpus}" if error is None else
+                     f"{who}: CPU affinity {cpus} not applied ({error}; this machine has CPUs "
+                     f"{_available_cpus()})")
     if request.fifo_priority is not None:
         p = request.fifo_priority
-        if not hasattr(os, "sched_setscheduler"):
-            lines.append(f"{who}: SCHED_FIFO {p} not applied: this platform has no "
-                         f"sched_setscheduler")
-        else:
-            try:
-                for tid in threads:
-                    _each_thread(os.sched_setscheduler, tid, os.SCHED_FIFO, os.sched_param(p))
-                lines.append(f"{who}: SCHED_FIFO priority {p}")
-            except PermissionError:
-                lines.append(f"{who}: SCHED_FIFO {p} not permitted (needs CAP_SYS_NICE or an "
-                             f"rtprio limit, `ulimit -r`); running with the default scheduler")
-            except OSError as exc:
-                lines.append(f"{who}: SCHED_FIFO {p} not applied ({exc.strerror}); running "
-                             f"with the default scheduler")
+        error = _on_every_thread("sched_setscheduler", getattr(os, "SCHED_FIFO", 1),
+                                 os.sched_param(p) if hasattr(os, "sched_param") else None)
+        if error == "Operation not permitted":
+            error = "not permitted: needs CAP_SYS_NICE or an rtprio limit, `ulimit -r`"
+        lines.append(f"{who}: SCHED_FIFO priority {p}" if error is None else
+                     f"{who}: SCHED_FIFO {p} not applied ({error}); running with the default "
+                     f"scheduler")
     return lines
 
 
-def _each_thread(call: Any, tid: int, *args: Any) -> None:
-    """``call(tid, *args)``, skipping a thread that ended in the meantime. The first thread
-    (the main one) is where a refusal shows, before any other is changed."""
-    try:
-        call(tid, *args)
-    except ProcessLookupError:
-        pass
+def _on_every_thread(call: str, *args: Any) -> str | None:
+    """``os.<call>(tid, *args)`` for every thread of this process; None when done, else why
+    not. The main thread comes first, so a refusal shows before any other thread changed; a
+    thread that ended in the meantime is skipped."""
+    fn = getattr(os, call, None)
+    if fn is None:
+        return f"this platform has no {call}"
+    for tid in _threads():
+        try:
+            fn(tid, *args)
+        except ProcessLookupError:
+            continue
+        except OSError as exc:
+            return str(exc.strerror)
+    return None
 
 
 def _available_cpus() -> str:

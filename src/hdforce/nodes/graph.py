@@ -693,8 +693,12 @@ def _run_graph(opts: RunOptions) -> RunResult:
         faults = fault_log.merge(brakes)
         loop["faults"] = len(faults)
         if opts.rejoin:
+            # the release's sample as the bridge recorded it in its brake (the runner's own
+            # view of /clock when the enable answer came may be a sample later)
+            released = {b["joint"]: b["released_t"] for b in brakes if "released_t" in b}
             loop["rejoin"] = {j: {"restarted_t": rejoin.restarted_at.get(j, math.nan),
-                                  "enabled_t": rejoin.enabled_at.get(j, math.nan),
+                                  "enabled_t": released.get(
+                                      j, rejoin.enabled_at.get(j, math.nan)),
                                   "enable_refused": rejoin.refused.get(j, 0)}
                               for j in opts.rejoin}
         monitor.set_loop(loop)

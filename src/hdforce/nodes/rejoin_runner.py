@@ -9,21 +9,10 @@ counted and the last reason kept. What happened is noted on the joint's fault.
 from __future__ import annotations
 
 import math
-import re
 import subprocess
 import time
 from collections.abc import Callable
 from typing import Any
-
-_RELEASED = re.compile(r" enabled at t = (-?[0-9]+(?:\.[0-9]+)?) s")
-
-
-def released_at(message: str, fallback: float) -> float:
-    """The simulation time (s) of a release from the bridge's ``/<joint>/enable`` answer
-    (``"<joint> enabled at t = 1.356000000 s"``), or ``fallback`` when it does not say."""
-    m = _RELEASED.search(message)
-    return float(m.group(1)) if m else fallback
-
 
 #: Wall seconds between two enable requests.
 RETRY = 0.25
@@ -84,9 +73,7 @@ class Rejoiner:
                 res = fut.result()
                 if res is not None and res.success:
                     del self.enabling[name]
-                    # the bridge's own sample of the release, not this runner's view of the
-                    # clock: the next sample's /clock may overtake the service's answer
-                    self.enabled_at[name] = released_at(res.message, sim_t)
+                    self.enabled_at[name] = sim_t   # fallback: graph.py takes the bridge's own
                     n = self.refused.get(name, 0)
                     self.note(name, f"{res.message} (/{name}/enable, refused {n} time(s) "
                                     f"before" + (f": {self.last_refusal[name]})" if n else ")"))
