@@ -9,9 +9,9 @@ back. Printed: the publisher's achieved tick rate, messages published, recorded,
 topic when any), and messages per second recorded.
 
     python scripts/bench_recorder.py [--modules 6] [--rate 1000] [--duration 10]
-                                     [--storage mcap|sqlite3] [--depth 10]
+                                     [--storage mcap|sqlite3] [--depth 1000]
 
-The publishers use the project's QoS (reliable, keep last 10) unless ``--depth`` is given: a
+The publishers use the project's QoS (reliable, keep last 1000) unless ``--depth`` is given: a
 reliable keep-last writer drops what its reader has not acknowledged when ``depth`` newer
 samples follow, so a recorder process starved of CPU for more than ``depth`` periods loses
 messages whatever its own queue depth.
@@ -44,7 +44,7 @@ ctx = Context(); rclpy.init(context=ctx)
 node = Node("bench_graph", context=ctx)
 topics = run_topics(names)
 from rclpy.qos import QoSProfile
-qos = common.CONTROL_QOS if depth == 10 else QoSProfile(
+qos = common.CONTROL_QOS if depth == common.CONTROL_QOS.depth else QoSProfile(
     reliability=common.CONTROL_QOS.reliability, history=common.CONTROL_QOS.history,
     depth=depth, durability=common.CONTROL_QOS.durability)
 pubs = {t: node.create_publisher(message_class(ty), t, qos,
@@ -121,8 +121,8 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1000.0, help="ticks per second")
     ap.add_argument("--duration", type=float, default=10.0, help="wall seconds of publishing")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    ap.add_argument("--depth", type=int, default=10,
-                    help="publisher history depth (10: the project's CONTROL_QOS)")
+    ap.add_argument("--depth", type=int, default=1000,
+                    help="publisher history depth (1000: the project's CONTROL_QOS)")
     args = ap.parse_args()
 
     from hdforce.bag import BagReader

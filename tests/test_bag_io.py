@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 from conftest import ros_env
 
-from hdforce.bag import BagReader, BagWriter
+from hdforce.bag import WRITER_DEPTH, BagReader, BagWriter
 from hdforce.bag_repair import repair_bag
 from hdforce.errors import BagError
 
@@ -110,7 +110,7 @@ def test_every_project_type_round_trips(tmp_path: Path, storage: str) -> None:
         assert r.custom_data == {"k": "v\nw"}
         assert {t: (i.msgtype, i.count) for t, i in r.topics.items()} == {
             t: (ty, 1) for t, ty, _ in msgs}
-        assert r.topics["/clock"].qos[0].depth == 10
+        assert r.topics["/clock"].qos[0].depth == WRITER_DEPTH == 1000
         got = list(r.messages())
     assert [(t, ts) for t, ts, _ in got] == [(t, 1000 + i) for i, (t, _, _) in enumerate(msgs)]
     for (topic, _, msg), (_, _, data) in zip(msgs, got, strict=True):

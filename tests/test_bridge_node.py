@@ -315,8 +315,7 @@ class InjectingController(HoldingController):
                 common.effort_message(PERIOD_NS, j, 0.1),     # stale: sample 1
                 common.effort_message(ns + 7 * PERIOD_NS, j, 0.1),   # not the awaited stamp
             ]
-            # Half at sample 3, half at sample 5: a burst beyond the depth 10 of the QoS history
-            # would drop the oldest messages before the bridge reads them.
+            # Half at sample 3, half at sample 5: bad commands in two different samples.
             for msg in bad[:5] if k == 3 else bad[5:]:
                 self.pub.publish(msg)
         if ns != self._last_ns and k in (4, 6):

@@ -50,6 +50,20 @@ def test_metrics_of_a_synthetic_record(tmp_path: Path) -> None:
     assert all(p.stat().st_size > 10_000 for p in paths)
 
 
+def test_recording_figures_name_the_topics_that_lost_messages() -> None:
+    from hdforce.nodes.graph import recording_figures
+
+    topics = ["/j1/motor_encoder", "/j1/link_encoder"]
+    status = {"samples_published": "1500", "republished": "2"}
+    whole = recording_figures(status, {topics[0]: 1502, topics[1]: 1502}, topics)
+    assert whole == {"encoder_messages_published": 1502, "encoder_messages_recorded": 3004,
+                     "encoder_messages_lost": {}}
+    # a topic the recorder never heard from lost all of it
+    part = recording_figures(status, {topics[0]: 1455}, topics)
+    assert part["encoder_messages_lost"] == {topics[0]: 47, topics[1]: 1502}
+    assert part["encoder_messages_recorded"] == 1455
+
+
 def test_latency_figures_and_histogram(tmp_path: Path) -> None:
     import json
 

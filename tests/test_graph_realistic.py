@@ -65,3 +65,5 @@ def test_realistic_plant_across_processes(tmp_path: Path) -> None:
             assert len(msg.position) == 1 and len(msg.velocity) == 0 and len(msg.effort) == 0
             seen += 1
     assert seen >= 4 * duration * 1000
+    rec = m["loop"]["recording"]
+    assert rec["encoder_messages_lost"] == {} and rec["encoder_messages_recorded"] == seen

@@ -80,8 +80,14 @@ def _storage_plugin(storage: str) -> Any:
     raise BagError(f"unknown bag storage {storage!r}; use one of {', '.join(STORAGES)}")
 
 
+#: History depth of every writer of the project (reliable, keep last, volatile): a reliable
+#: keep-last writer overwrites what a stalled reader has not acknowledged once ``WRITER_DEPTH``
+#: newer samples follow, so this bounds a recorder's stall without loss (1 s at 1 kHz).
+WRITER_DEPTH = 1000
+
+
 def default_qos() -> list[Any]:
-    """The project's topic QoS (reliable, keep last 10, volatile) as rosbags ``Qos``."""
+    """The project's writer QoS (reliable, keep last :data:`WRITER_DEPTH`) as rosbags ``Qos``."""
     from rosbags.interfaces import (
         Qos,
         QosDurability,
@@ -92,7 +98,7 @@ def default_qos() -> list[Any]:
     )
 
     zero = QosTime(0, 0)
-    return [Qos(QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE,
+    return [Qos(QosHistory.KEEP_LAST, WRITER_DEPTH, QosReliability.RELIABLE, QosDurability.VOLATILE,
                 zero, zero, QosLiveliness.AUTOMATIC, zero, False)]
 
 

@@ -7,11 +7,14 @@ Discovery
     it sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value, so that no
     discovery traffic leaves the machine (docs/design.md §4).
 QoS
-    :data:`CONTROL_QOS` (reliable, keep last 10, volatile) for the encoder and command topics: it
-    lost 0 of 5,000 messages at 1 kHz across processes, where best effort depth 1 lost ~1.4 %
-    (docs/design.md §4). :data:`TRUTH_QOS` (reliable, keep last 100) is for what only recorders read
-    (``/sim/*`` ground truth, telemetry): a reliable keep-last writer drops samples that a
-    CPU-starved reader has not acknowledged when its history is full, so these keep more.
+    Every writer of the project offers reliable, keep last :data:`hdforce.bag.WRITER_DEPTH`
+    (1000), volatile: :data:`CONTROL_QOS` for the encoder and command topics, :data:`TRUTH_QOS`
+    for what only recorders read (``/sim/*`` ground truth, telemetry, ``/clock``). A reliable
+    keep-last writer overwrites the samples a reader has not acknowledged once its history is
+    full, so the history bounds how long a CPU-starved recorder may stall without losing
+    messages: with keep last 10 a fresh-clone CI run's recorder lost 187 of 6,004 encoder
+    messages; 1000 samples are 1 s at 1 kHz. The deeper history did not raise the publish cost
+    (docs/design.md §4). Controllers read with :data:`SENSOR_QOS` (keep last 1).
 Stamps
     Simulation time is handled as integer nanoseconds (``int``) so that a sample's stamp and the
     stamp of the command answering it compare exactly (no float round trip): sample ``k`` of a
@@ -33,6 +36,8 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
+from hdforce.bag import WRITER_DEPTH
+
 #: Environment variable that limits DDS discovery (docs/design.md §4).
 DISCOVERY_RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
@@ -46,14 +51,12 @@ def reliable_qos(depth: int) -> QoSProfile:
     )
 
 
-#: The encoder and command topics: reliable, keep last 10 (lost 0 of 5,000 at 1 kHz across
-#: processes, where best effort depth 1 lost ~1.4 %, docs/design.md §4).
-CONTROL_QOS = reliable_qos(10)
+#: The encoder and command topics' writers: reliable, keep last 1000 (see the module docstring:
+#: a recorder stalled for fewer than 1000 samples loses none).
+CONTROL_QOS = reliable_qos(WRITER_DEPTH)
 
-#: What only recorders read (``/sim/*`` ground truth, telemetry, ``/clock``): keep last 100, as
-#: a reliable keep-last writer drops the samples a CPU-starved reader has not acknowledged when
-#: its history is full.
-TRUTH_QOS = reliable_qos(100)
+#: What only recorders read (``/sim/*`` ground truth, telemetry, ``/clock``): the same depth.
+TRUTH_QOS = reliable_qos(WRITER_DEPTH)
 
 #: A controller's encoder subscriptions: keep last 1. A controller must act on the freshest
 #: sample: in lockstep only one sample is ever outstanding, and in real time a module that fell

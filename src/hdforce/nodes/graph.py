@@ -32,7 +32,12 @@ from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config
 from hdforce.errors import HdforceError
 from hdforce.evaluation import RunRecord
-from hdforce.ros_common import NS_PER_S, ensure_local_discovery
+from hdforce.ros_common import (
+    NS_PER_S,
+    ensure_local_discovery,
+    link_encoder_topic,
+    motor_encoder_topic,
+)
 from hdforce.scheduling import Scheduling, single_threaded_math
 from hdforce.scheduling import describe as describe_scheduling
 
@@ -281,6 +286,35 @@ def latency_figures(status: dict[str, str]) -> dict[str, Any]:
     if isinstance(hist, dict):
         out["latency_histogram"] = hist
     return out
+
+
+def recording_figures(status: dict[str, str], counts: dict[str, int],
+                      topics: list[str]) -> dict[str, Any]:
+    """What the run's recorder kept of each encoder topic in ``topics``.
+
+    Parameters
+    ----------
+    status : dict of str to str
+        The bridge's final ``/sim/status`` values: each encoder topic carried
+        ``samples_published + republished`` messages.
+    counts : dict of str to int
+        Messages the recorder received per topic.
+    topics : list of str
+        The encoder topics.
+
+    Returns
+    -------
+    dict
+        ``encoder_messages_published`` (per topic), ``encoder_messages_recorded`` (sum over
+        ``topics``) and ``encoder_messages_lost`` ({topic: count}, only topics that lost any).
+        A loss means the recorder stalled for longer than its writers' history
+        (:data:`hdforce.bag.WRITER_DEPTH` samples): the bag is incomplete.
+    """
+    published = _int(status.get("samples_published")) + _int(status.get("republished"))
+    lost = {t: published - counts.get(t, 0) for t in topics if counts.get(t, 0) < published}
+    return {"encoder_messages_published": published,
+            "encoder_messages_recorded": sum(counts.get(t, 0) for t in topics),
+            "encoder_messages_lost": lost}
 
 
 def parse_brakes(status: dict[str, str]) -> list[dict[str, Any]]:
@@ -687,8 +721,16 @@ def _run_graph(opts: RunOptions) -> RunResult:
             "cpu_us_per_cycle": cpu.per_cycle(config.simulation.control_period),
             "scheduling": cpu.scheduling,
             **latency_figures(status),
+            "recording": recording_figures(
+                status, monitor.counts,
+                [t for j in names for t in (motor_encoder_topic(j), link_encoder_topic(j))]),
             "bridge_counters": status,
         }
+        lost = loop["recording"]["encoder_messages_lost"]
+        if lost:
+            print(f"hdforce: warning: the recorder lost {sum(lost.values())} encoder messages "
+                  f"({', '.join(f'{t}: {n}' for t, n in lost.items())}): it stalled for more "
+                  f"than the writers' history; the bag is incomplete", file=sys.stderr)
         brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)
         faults = fault_log.merge(brakes)
         loop["faults"] = len(faults)
