@@ -250,6 +250,24 @@ def test_clock_and_constraint_ground_truth_on_the_wall() -> None:
         np.testing.assert_allclose(Jp.T @ np.array([fx, fy]), tau_c, rtol=1e-9, atol=1e-9)
 
 
+def test_truth_decimation_thins_clock_and_truth_never_the_encoders() -> None:
+    """truth_decimation 5: /clock and /sim/* every 5th sample, the encoders every sample."""
+    cfg = mismatched_config()
+    res = run_bridge(cfg, holders(cfg), duration=0.05, truth_decimation=5)
+    rec = res.extra["recorder"]
+    republished = res.bridge_counters["republished"]
+    every = [k * PERIOD_NS for k in range(51)]
+    fifth = every[::5]
+    for topic, msgs in res.encoders.items():
+        assert [m[0] for m in once(msgs, republished)] == every, topic
+    assert [s for s, *_ in res.truth] == fifth
+    assert [s for s, _ in rec.tau_c] == fifth
+    # a republished sample (lockstep, while waiting) carries its clock along
+    clock = once(rec.clock, republished)
+    assert [s for s in clock if s % (5 * PERIOD_NS) == 0] == fifth
+    assert len(clock) - len(fifth) <= republished
+
+
 def test_zero_torque_lets_the_arm_fall() -> None:
     """Negative control of the hold test: without the holding law the bound is violated."""
     cfg = mismatched_config()

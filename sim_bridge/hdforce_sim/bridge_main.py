@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="wall seconds to wait for the first commands")
     p.add_argument("--no-ground-truth", action="store_true", help="do not publish /sim/*")
     p.add_argument("--truth-decimation", type=int,
-                   help="publish /sim/* ground truth every N samples")
+                   help="publish /sim/* ground truth and /clock every N samples")
     p.add_argument("--wait-for-recorder", action="store_true",
                    help="start only when a recorder subscribes to every topic")
     p.add_argument("--recorder-evaluation-only", action="store_true",

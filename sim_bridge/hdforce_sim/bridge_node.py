@@ -9,10 +9,11 @@ Per joint module ``<joint>`` it publishes ``/<joint>/motor_encoder`` and
 ``/<joint>/link_encoder`` (JointState: the angle in ``position``, no effort, no velocity unless
 ``encoders.publish_velocity``; one ``header.stamp`` per sample) and takes
 ``/<joint>/effort_command`` (``effort[0]``, stamped with the sample it answers). For evaluation
-only: ``/clock`` and the ground truth ``/sim/*`` (joint and
-drive truth, torque parts, constraint torque and force, contact force, end effector; stamped
-with the sample, when ``publish_ground_truth``) and ``/sim/status`` (the counters every 0.5 s,
-WARN after a rejection or a brake). Fields: docs/design.md §2 and :mod:`hdforce.ros_common`.
+only: ``/clock`` and the ground truth ``/sim/*`` (joint and drive truth, torque parts,
+constraint torque and force, contact force, end effector; stamped with the sample, when
+``publish_ground_truth``; both every ``truth_decimation`` samples) and ``/sim/status`` (the
+counters every 0.5 s, WARN after a rejection or a brake). Fields: docs/design.md §2 and
+:mod:`hdforce.ros_common`.
 
 Modes
 -----
@@ -240,8 +241,9 @@ class SimBridgeNode(Node):
             "warmup_cycles", 100, "real time: samples stepped in lockstep (every module "
             "answered) before the wall clock starts", 0, 100000)
         self.truth_decimation: int = self._declare_int(
-            "truth_decimation", 1, "publish /sim/* ground truth every N samples (real-time "
-            "runs on a small machine: less load on the recorder)", 1, 1000)
+            "truth_decimation", 1, "publish /sim/* ground truth and /clock every N samples "
+            "(real-time runs on a small machine, identification: less load on the bridge "
+            "and the recorder)", 1, 1000)
         max_age = self._declare(
             "max_command_age", 0.02, "real time: a module whose held command answers a sample "
             "older than this (simulation s) goes to the safe state; 0 = never",
@@ -401,8 +403,10 @@ class SimBridgeNode(Node):
         for i in range(self.n):
             self.pub_motor[i].publish(self._msg_motor[i])
             self.pub_link[i].publish(self._msg_link[i])
-        self.pub_clock.publish(self._clock_msg)
-        if self.publish_ground_truth and not republish and self.k % self.truth_decimation == 0:
+        on_truth_sample = not republish and self.k % self.truth_decimation == 0
+        if republish or on_truth_sample:    # /clock: evaluation only, at the truth's rate
+            self.pub_clock.publish(self._clock_msg)
+        if self.publish_ground_truth and on_truth_sample:
             self._publish_truth(self.stamp_ns)
         now = time.monotonic()
         self.last_publish = now

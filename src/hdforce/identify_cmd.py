@@ -96,16 +96,15 @@ def recordings_from_bag(bag_path: Path, config: Config
     module's first brake on (the run's fault record) are dropped: a braked rotor is held by a
     torque its module does not know.
     """
-    from hdforce.bag import BagReader, typestore
+    from hdforce.bag import BagReader
     from hdforce.ros_common import (
         effort_command_topic,
         link_encoder_topic,
         motor_encoder_topic,
-        stamp_ns,
     )
+    from hdforce.wire import WireError, decode_joint_state
 
     bag = BagReader(bag_path)
-    ts = typestore()
     braked = brake_times(bag.custom_data)
     out: dict[str, list[ModuleRecording]] = {}
     for j in config.joint_names:
@@ -120,11 +119,11 @@ def recordings_from_bag(bag_path: Path, config: Config
         kinds = {v: k for k, v in topics.items()}
         for topic, _t, data in bag.messages(list(topics.values())):
             try:
-                msg = ts.deserialize_cdr(bytes(data), "sensor_msgs/msg/JointState")
-            except Exception:
+                msg = decode_joint_state(data)   # 8× faster than rosbags' deserializer here
+            except WireError as exc:
                 raise BagError(f"{bag_path}: {topic}: a message does not deserialize as "
-                               f"sensor_msgs/msg/JointState") from None
-            ns = stamp_ns(msg)
+                               f"sensor_msgs/msg/JointState ({exc})") from None
+            ns = msg.stamp_ns
             kind = kinds[topic]
             values = msg.effort if kind == "cmd" else msg.position
             if len(values) != 1:
@@ -187,7 +186,13 @@ def plot_fit(rec: list[ModuleRecording], config: Config, fit: DriveFit, path: Pa
     return path
 
 
-def identify(config: Config, out: Path, *, bag: Path | None = None, duration: float = 40.0,
+#: The excitation run publishes ground truth and telemetry every N samples only: the fit reads
+#: the encoders and commands (full rate), never the truth, and the bridge's truth messages are
+#: most of its per-cycle cost (docs/calibration.md).
+TRUTH_DECIMATION = 100
+
+
+def identify(config: Config, out: Path, *, bag: Path | None = None, duration: float = 30.0,
              in_process: bool = False, progress: bool = True,
              log: Any = print) -> dict[str, Any]:
     """Run (or read) the excitation, fit each module and write ``out``; the document."""
@@ -215,7 +220,7 @@ def identify(config: Config, out: Path, *, bag: Path | None = None, duration: fl
         result = run_graph(RunOptions(config=exc, duration=duration, mode="lockstep",
                                       in_process=in_process, free_space=True,
                                       gains_file=gains_path, bag_path=bag, progress=progress,
-                                      log_dir=work / "logs"))
+                                      log_dir=work / "logs", decimation=TRUTH_DECIMATION))
         for f in result.faults:
             log(f"identify: fault during the excitation: {f['node']} at t = {f['t']:.3f} s: "
                 f"{f['what']}; its samples from then on are not used")
@@ -253,7 +258,7 @@ class _IdentifyCommand:
         p.add_argument("--out", required=True, help="calibration YAML to write")
         p.add_argument("--bag", default=None,
                        help="fit this recorded run instead of running the excitation")
-        p.add_argument("--duration", type=float, default=40.0,
+        p.add_argument("--duration", type=float, default=30.0,
                        help="excitation length (simulation seconds)")
         p.add_argument("--in-process", action="store_true")
         p.add_argument("--quiet", action="store_true", help="no progress bar")

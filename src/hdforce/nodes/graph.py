@@ -73,8 +73,9 @@ class RunOptions:
     probe : callable or None
         Called with the monitor node at every spin of the run (tests inspect the ROS graph).
     decimation : int or None
-        Publish ground truth and telemetry every N samples (default 1 in lockstep, 10 in real
-        time: on 2 cores the recorder's load otherwise starves the 1 kHz loop). In real time
+        Publish ground truth, ``/clock`` and telemetry every N samples (default 1 in lockstep,
+        10 in real time: on 2 cores the recorder's load otherwise starves the 1 kHz loop; the
+        runner's fault timing then has N samples' resolution). In real time
         the monitor also records only the evaluation streams (``/clock``, ``/sim/*``,
         telemetry), not the encoders and commands.
     stop_on_fault : bool
