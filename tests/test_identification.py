@@ -297,6 +297,53 @@ def test_identify_refuses_a_bag_without_the_modules_topics(tmp_path: Path) -> No
     assert not (tmp_path / "cal.yaml").exists()
 
 
+def test_a_bag_with_a_second_writer_is_refused(tmp_path: Path) -> None:
+    """Another run on the same ROS domain writes the same topics with the same stamps: its
+    samples would silently mix with the module's own; a repeated identical one is fine."""
+    from rclpy.serialization import serialize_message
+
+    from hdforce import ros_common as common
+    from hdforce.bag import BagWriter
+    from hdforce.errors import BagError
+    from hdforce.identify_cmd import recordings_from_bag
+
+    cfg = load_config(CONFIG_A)
+    period_ns = 1_000_000
+
+    def write(path: Path, foreign: bool) -> None:
+        with BagWriter(path) as w:
+            for j in cfg.joint_names:
+                topics = (common.motor_encoder_topic(j), common.link_encoder_topic(j),
+                          common.effort_command_topic(j))
+                for t in topics:
+                    w.add_topic(t, "sensor_msgs/msg/JointState")
+            ts = 1
+            for k in range(300):
+                ns = k * period_ns
+                for j in cfg.joint_names:
+                    msgs = [(common.motor_encoder_topic(j),
+                             common.joint_state(ns, [j], [0.01 * k])),
+                            (common.link_encoder_topic(j),
+                             common.joint_state(ns, [j], [1e-4 * k])),
+                            (common.effort_command_topic(j), common.effort_message(ns, j, 0.1))]
+                    if k == 150:    # a republished sample: the same message again
+                        msgs.append(msgs[0])
+                    if foreign and k == 200:
+                        msgs.append((common.link_encoder_topic(j),
+                                     common.joint_state(ns, [j], [0.5])))
+                    for topic, msg in msgs:
+                        w.write(topic, serialize_message(msg), ts)
+                        ts += 1
+
+    write(tmp_path / "own", False)
+    recs = recordings_from_bag(tmp_path / "own", cfg)
+    assert [r.time.size for r in recs["joint1"]] == [300]
+    write(tmp_path / "mixed", True)
+    with pytest.raises(BagError, match=r"link_encoder: two different messages for the sample "
+                                       r"at t = 0\.200 s: a second writer"):
+        recordings_from_bag(tmp_path / "mixed", cfg)
+
+
 def test_run_refuses_a_bad_calibration_before_starting(tmp_path: Path) -> None:
     cal = tmp_path / "cal.yaml"
     cal.write_text("hdforce_calibration: 1\nnominal:\n  joint1: {harmonic_drive: "

@@ -25,6 +25,16 @@ def test_streams_read_the_cdr_that_rclpy_writes() -> None:
     assert s.drive[5_000_000] == [0.5, 0.25]
 
 
+def test_a_second_simulators_truth_is_counted_and_not_mixed_in() -> None:
+    s = RunStreams(("joint1",))
+    own = common.joint_state(7_000_000, ["joint1"], [0.1], [0.0], [1.0])
+    foreign = common.joint_state(7_000_000, ["joint1"], [2.0], [0.0], [-5.0])
+    s.feed(common.JOINT_TRUTH_TOPIC, serialize_message(own), 1)
+    s.feed(common.JOINT_TRUTH_TOPIC, serialize_message(foreign), 2)
+    assert s.conflicting_samples == 1
+    assert s.truth[7_000_000] == ([0.1], [1.0], [0.0])
+
+
 def test_streams_refuse_bytes_that_are_no_joint_state() -> None:
     s = RunStreams(("joint1",))
     with pytest.raises(WireError):

@@ -91,8 +91,9 @@ def recordings_from_bag(bag_path: Path, config: Config
     """Each module's own encoder angles and applied motor torque from a recorded run.
 
     The commands are saturated at the module's (nominal) motor limit, as the drive applies
-    them. Samples are joined by stamp (first message of each); a sample that lost a message
-    (a recorder under load drops some) splits the run into gap-free segments. Samples from a
+    them. Samples are joined by stamp (first message of each; a stamp with two different
+    messages on one topic, i.e. a second writer, is a :class:`BagError`); a sample that lost a
+    message (a recorder under load drops some) splits the run into gap-free segments. Samples from a
     module's first brake on (the run's fault record) are dropped: a braked rotor is held by a
     torque its module does not know.
     """
@@ -128,7 +129,14 @@ def recordings_from_bag(bag_path: Path, config: Config
             values = msg.effort if kind == "cmd" else msg.position
             if len(values) != 1:
                 continue
-            series[kind].setdefault(ns, float(values[0]))
+            value = float(values[0])
+            known = series[kind].setdefault(ns, value)
+            if known != value and not (math.isnan(known) and math.isnan(value)):
+                # a republished sample repeats itself; a different value is a second writer
+                raise BagError(
+                    f"{bag_path}: {topic}: two different messages for the sample at "
+                    f"t = {ns * 1e-9:.3f} s: a second writer on the topic (another run on "
+                    f"the same ROS domain?); identification needs the module's own data only")
         stamps = sorted(set(series["motor"]) & set(series["link"]) & set(series["cmd"]))
         if j in braked:
             stamps = [x for x in stamps if x < round(braked[j] * 1e9)]

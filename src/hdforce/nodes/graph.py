@@ -727,6 +727,12 @@ def _run_graph(opts: RunOptions) -> RunResult:
                 [t for j in names for t in (motor_encoder_topic(j), link_encoder_topic(j))]),
             "bridge_counters": status,
         }
+        conflicts = monitor.streams.conflicting_samples
+        loop["recording"]["conflicting_truth_samples"] = conflicts
+        if conflicts:
+            print(f"hdforce: warning: {conflicts} ground-truth samples arrived twice: a second "
+                  f"simulator publishes on this ROS domain (another run?); the metrics may mix "
+                  f"the two runs: run with a ROS_DOMAIN_ID of its own", file=sys.stderr)
         lost = loop["recording"]["encoder_messages_lost"]
         if lost:
             print(f"hdforce: warning: the recorder lost {sum(lost.values())} encoder messages "

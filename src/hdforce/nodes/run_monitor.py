@@ -107,6 +107,9 @@ class RunStreams:
         self.drive_parts: dict[int, list[float]] = {}
         self.telemetry: dict[str, dict[int, list[float]]] = {j: {} for j in self.names}
         self.status: dict[str, str] = {}
+        #: Ground-truth samples seen twice with different values: a second simulator on the
+        #: topics (another run on the same ROS domain); the first one is kept.
+        self.conflicting_samples = 0
         self.last_clock_ns = -1
         #: Receive times (ns since the epoch) of the first and last /clock message.
         self.first_clock_wall_ns: int | None = None
@@ -123,7 +126,13 @@ class RunStreams:
             self.last_clock_wall_ns = timestamp_ns
         elif topic == common.JOINT_TRUTH_TOPIC:
             js = decode_joint_state(data)
-            self.truth[js.stamp_ns] = (list(js.position), list(js.effort), list(js.velocity))
+            if js.stamp_ns in self.truth:
+                # the bridge publishes each sample's truth once: a second one is a second
+                # simulator on the topic; the first is kept
+                self.conflicting_samples += 1
+            else:
+                self.truth[js.stamp_ns] = (list(js.position), list(js.effort),
+                                           list(js.velocity))
         elif topic == common.CONSTRAINT_FORCE_TOPIC:
             v = deserialize_message(data, Vector3Stamped)
             self.force[common.time_to_ns(v.header.stamp)] = float(v.vector.x)
