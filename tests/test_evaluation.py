@@ -51,17 +51,21 @@ def test_metrics_of_a_synthetic_record(tmp_path: Path) -> None:
 
 
 def test_recording_figures_name_the_topics_that_lost_messages() -> None:
-    from hdforce.nodes.graph import recording_figures
+    from hdforce.nodes.graph import recording_figures, recording_warnings
 
     topics = ["/j1/motor_encoder", "/j1/link_encoder"]
     status = {"samples_published": "1500", "republished": "2"}
     whole = recording_figures(status, {topics[0]: 1502, topics[1]: 1502}, topics)
     assert whole == {"encoder_messages_published": 1502, "encoder_messages_recorded": 3004,
-                     "encoder_messages_lost": {}}
+                     "encoder_messages_lost": {}, "conflicting_truth_samples": 0}
+    assert recording_warnings(whole) == []
     # a topic the recorder never heard from lost all of it
-    part = recording_figures(status, {topics[0]: 1455}, topics)
+    part = recording_figures(status, {topics[0]: 1455}, topics, conflicting_truth_samples=3)
     assert part["encoder_messages_lost"] == {topics[0]: 47, topics[1]: 1502}
     assert part["encoder_messages_recorded"] == 1455
+    twice, lost = recording_warnings(part)
+    assert twice.startswith("3 ground-truth samples arrived twice")
+    assert "lost 1549 encoder messages (/j1/motor_encoder: 47, /j1/link_encoder: 1502)" in lost
 
 
 def test_latency_figures_and_histogram(tmp_path: Path) -> None:

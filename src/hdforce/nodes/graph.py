@@ -289,8 +289,8 @@ def latency_figures(status: dict[str, str]) -> dict[str, Any]:
     return out
 
 
-def recording_figures(status: dict[str, str], counts: dict[str, int],
-                      topics: list[str]) -> dict[str, Any]:
+def recording_figures(status: dict[str, str], counts: dict[str, int], topics: list[str],
+                      conflicting_truth_samples: int = 0) -> dict[str, Any]:
     """What the run's recorder kept of each encoder topic in ``topics``.
 
     Parameters
@@ -302,20 +302,39 @@ def recording_figures(status: dict[str, str], counts: dict[str, int],
         Messages the recorder received per topic.
     topics : list of str
         The encoder topics.
+    conflicting_truth_samples : int
+        Ground-truth samples that arrived twice (:class:`RunStreams`'s count).
 
     Returns
     -------
     dict
         ``encoder_messages_published`` (per topic), ``encoder_messages_recorded`` (sum over
-        ``topics``) and ``encoder_messages_lost`` ({topic: count}, only topics that lost any).
-        A loss means the recorder stalled for longer than its writers' history
-        (:data:`hdforce.bag.WRITER_DEPTH` samples): the bag is incomplete.
+        ``topics``), ``encoder_messages_lost`` ({topic: count}, only topics that lost any) and
+        ``conflicting_truth_samples``. A loss means the recorder stalled for longer than its
+        writers' history (:data:`hdforce.bag.WRITER_DEPTH` samples): the bag is incomplete.
     """
     published = _int(status.get("samples_published")) + _int(status.get("republished"))
     lost = {t: published - counts.get(t, 0) for t in topics if counts.get(t, 0) < published}
     return {"encoder_messages_published": published,
             "encoder_messages_recorded": sum(counts.get(t, 0) for t in topics),
-            "encoder_messages_lost": lost}
+            "encoder_messages_lost": lost,
+            "conflicting_truth_samples": conflicting_truth_samples}
+
+
+def recording_warnings(recording: dict[str, Any]) -> list[str]:
+    """One line per problem :func:`recording_figures` found (none for a whole recording)."""
+    out = []
+    conflicts = recording["conflicting_truth_samples"]
+    if conflicts:
+        out.append(f"{conflicts} ground-truth samples arrived twice: a second simulator "
+                   f"publishes on this ROS domain (another run?); the metrics may mix the two "
+                   f"runs: run with a ROS_DOMAIN_ID of its own")
+    lost = recording["encoder_messages_lost"]
+    if lost:
+        out.append(f"the recorder lost {sum(lost.values())} encoder messages "
+                   f"({', '.join(f'{t}: {n}' for t, n in lost.items())}): it stalled for more "
+                   f"than the writers' history; the bag is incomplete")
+    return out
 
 
 def parse_brakes(status: dict[str, str]) -> list[dict[str, Any]]:
@@ -724,20 +743,12 @@ def _run_graph(opts: RunOptions) -> RunResult:
             **latency_figures(status),
             "recording": recording_figures(
                 status, monitor.counts,
-                [t for j in names for t in (motor_encoder_topic(j), link_encoder_topic(j))]),
+                [t for j in names for t in (motor_encoder_topic(j), link_encoder_topic(j))],
+                monitor.streams.conflicting_samples),
             "bridge_counters": status,
         }
-        conflicts = monitor.streams.conflicting_samples
-        loop["recording"]["conflicting_truth_samples"] = conflicts
-        if conflicts:
-            print(f"hdforce: warning: {conflicts} ground-truth samples arrived twice: a second "
-                  f"simulator publishes on this ROS domain (another run?); the metrics may mix "
-                  f"the two runs: run with a ROS_DOMAIN_ID of its own", file=sys.stderr)
-        lost = loop["recording"]["encoder_messages_lost"]
-        if lost:
-            print(f"hdforce: warning: the recorder lost {sum(lost.values())} encoder messages "
-                  f"({', '.join(f'{t}: {n}' for t, n in lost.items())}): it stalled for more "
-                  f"than the writers' history; the bag is incomplete", file=sys.stderr)
+        for line in recording_warnings(loop["recording"]):
+            print(f"hdforce: warning: {line}", file=sys.stderr)
         brakes = list(bridge.faults) if bridge is not None else parse_brakes(status)
         faults = fault_log.merge(brakes)
         loop["faults"] = len(faults)
