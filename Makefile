@@ -27,7 +27,7 @@ test: $(STAMP)
 	$(PY) -m ruff check src sim_bridge tests scripts ros_ws
 	$(PY) -m mypy
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra -n 2 --dist loadgroup
 
 bench: $(STAMP)
 	$(PY) scripts/bench_physics.py

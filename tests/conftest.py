@@ -4,7 +4,9 @@ Before anything imports rclpy, this sets
 
 * ``ROS_DOMAIN_ID`` to a test-unique value derived from the pid (1..200), unless
   ``HDFORCE_TEST_DOMAIN_ID`` is set (then that value is used), so that concurrent test runs on
-  the machine never see each other's topics;
+  the machine never see each other's topics. Under pytest-xdist (``make test`` runs two
+  workers) the value comes from the controlling process's pid and the worker's number, so that
+  the two workers of one run never share a domain;
 * ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user set a value (docs/design.md §4).
 
 Subprocesses started by tests inherit both through :func:`ros_env`.
@@ -22,10 +24,38 @@ from typing import Any
 
 import pytest
 
-_domain = os.environ.get("HDFORCE_TEST_DOMAIN_ID")
-os.environ["ROS_DOMAIN_ID"] = _domain if _domain else str(1 + os.getpid() % 200)
+
+def _test_domain_id() -> str:
+    explicit = os.environ.get("HDFORCE_TEST_DOMAIN_ID")
+    if explicit:
+        return explicit
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")  # "gw0", "gw1", ... under xdist
+    if worker.startswith("gw") and worker[2:].isdigit():
+        # Workers are children of the controlling pytest: one base per run, one slot per worker.
+        return str(1 + (os.getppid() % 50) * 4 + int(worker[2:]) % 4)
+    return str(1 + os.getpid() % 200)
+
+
+os.environ["ROS_DOMAIN_ID"] = _test_domain_id()
 if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+
+#: Test files whose tests start a graph of several processes (or network namespaces). Under
+#: pytest-xdist they all run in one worker, one after the other, so that two multi-process
+#: graphs never share the 2 cores; the other worker runs everything else meanwhile.
+PROCESS_GRAPH_FILES = frozenset({
+    "test_bag_ros.py", "test_faults.py", "test_faults_hostile.py", "test_graph.py",
+    "test_graph_realistic.py", "test_hosts_netns.py", "test_identification.py",
+    "test_rejoin.py",
+})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Group the multi-process tests for ``--dist loadgroup`` (see PROCESS_GRAPH_FILES)."""
+    for item in items:
+        if item.path.name in PROCESS_GRAPH_FILES:
+            item.add_marker(pytest.mark.xdist_group("process_graphs"))
 
 
 def ros_env() -> dict[str, str]:
@@ -107,5 +137,8 @@ def offline_baseline(config: Any, duration: float, gains_file: Any) -> Any:
         rec = simulate(config, duration, constrained=False,
                        gains=load_gains(gains_file, config))
         path.parent.mkdir(parents=True, exist_ok=True)
-        baseline_from_record(config, rec, key).save(path)
+        # Two test workers may compute the same baseline: write aside, then rename.
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+        baseline_from_record(config, rec, key).save(tmp)
+        os.replace(tmp, path)
     return path

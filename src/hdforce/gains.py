@@ -23,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -158,9 +159,14 @@ def save_gains(g: Gains, path: str | Path) -> None:
     text = "# hdforce gains (hdforce gains); regenerate when controller.synthesis changes\n"
     text += yaml.safe_dump(gains_to_dict(g), sort_keys=False, default_flow_style=None,
                            width=120)
+    target = Path(path)
+    # Written aside and renamed: a process reading the same cached file never sees half of it.
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
-        Path(path).write_text(text)
+        tmp.write_text(text)
+        os.replace(tmp, target)
     except OSError as exc:
+        tmp.unlink(missing_ok=True)
         raise GainsError(f"{path}: cannot write gains: {exc.strerror}") from None
 
 
