@@ -45,8 +45,8 @@ if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
 #: pytest-xdist they all run in one worker, one after the other, so that two multi-process
 #: graphs never share the 2 cores; the other worker runs everything else meanwhile.
 PROCESS_GRAPH_FILES = frozenset({
-    "test_bag_ros.py", "test_faults.py", "test_faults_hostile.py", "test_graph.py",
-    "test_graph_realistic.py", "test_hosts_netns.py", "test_identification.py",
+    "test_bag_ros.py", "test_bench_platform.py", "test_faults.py", "test_faults_hostile.py",
+    "test_graph.py", "test_graph_realistic.py", "test_hosts_netns.py", "test_identification.py",
     "test_rejoin.py",
 })
 
