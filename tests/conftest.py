@@ -137,8 +137,6 @@ def offline_baseline(config: Any, duration: float, gains_file: Any) -> Any:
         rec = simulate(config, duration, constrained=False,
                        gains=load_gains(gains_file, config))
         path.parent.mkdir(parents=True, exist_ok=True)
-        # Two test workers may compute the same baseline: write aside, then rename.
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-        baseline_from_record(config, rec, key).save(tmp)
-        os.replace(tmp, path)
+        # two test workers may compute the same baseline: save() writes aside and renames
+        baseline_from_record(config, rec, key).save(path)
     return path

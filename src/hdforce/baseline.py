@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,10 +139,22 @@ class FreeSpaceBaseline:
                    names=tuple(names), fingerprint=fingerprint)
 
     def save(self, path: str | Path) -> None:
-        """Write the baseline to ``path`` (``.npz``; numpy appends the suffix if missing)."""
-        np.savez(Path(path), time=self.time, torque=self.torque,
-                 names=np.array(self.names, dtype=np.str_),
-                 fingerprint=np.array(self.fingerprint, dtype=np.str_))
+        """Write the baseline to ``path`` (``.npz``; the suffix is appended if missing).
+
+        The file is written aside and renamed into place, so a process reading the same
+        (cached) path never sees half of it.
+        """
+        target = Path(path)
+        if target.suffix != ".npz":
+            target = target.with_name(target.name + ".npz")
+        tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp.npz")
+        try:
+            np.savez(tmp, time=self.time, torque=self.torque,
+                     names=np.array(self.names, dtype=np.str_),
+                     fingerprint=np.array(self.fingerprint, dtype=np.str_))
+            os.replace(tmp, target)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     @classmethod
     def load(cls, path: str | Path) -> FreeSpaceBaseline:

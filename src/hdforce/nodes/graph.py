@@ -893,8 +893,6 @@ def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None 
                                   calibration_file=calibration_file))
     baseline = baseline_from_record(config, result.record, key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
-    baseline.save(tmp)
-    os.replace(tmp, path)
+    baseline.save(path)      # written aside and renamed (FreeSpaceBaseline.save)
     return path
 

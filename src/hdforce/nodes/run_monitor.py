@@ -107,8 +107,9 @@ class RunStreams:
         self.drive_parts: dict[int, list[float]] = {}
         self.telemetry: dict[str, dict[int, list[float]]] = {j: {} for j in self.names}
         self.status: dict[str, str] = {}
-        #: Ground-truth samples seen twice with different values: a second simulator on the
-        #: topics (another run on the same ROS domain); the first one is kept.
+        #: Ground-truth samples that arrived a second time (the bridge publishes each once): a
+        #: second simulator on the topics (another run on the same ROS domain); the first one
+        #: is kept.
         self.conflicting_samples = 0
         self.last_clock_ns = -1
         #: Receive times (ns since the epoch) of the first and last /clock message.
