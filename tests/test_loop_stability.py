@@ -118,7 +118,11 @@ def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config,
     # The hidden modes: z = 1 (∫e and z_τ redundant: the eigenvector is theirs and x_c's),
     # z = 0 (τ_prev, unused in "consistent" mode), one observer-error pair; all else visible.
     vis, hid = ls.modes(P, L, steps)
-    assert sorted(round(abs(z), 4) for z in hid) == [0.0, 0.517, 0.517, 1.0]
+    obs = cfg.controller.velocity_observer
+    assert obs.link_bandwidth == obs.motor_bandwidth      # one error pair, shared
+    l1, l2 = observer_gains(obs.link_bandwidth, obs.damping, T)
+    err = abs(np.linalg.eigvals(np.array([[1 - l1, T * (1 - l1)], [-l2 / T, 1 - l2]]))[0])
+    assert sorted(round(abs(z), 4) for z in hid) == [0.0, round(err, 4), round(err, 4), 1.0]
     assert max(abs(z) for z in vis) < 1.0
     M = ls.closed_loop(P, L)
     w, V = np.linalg.eig(M)
@@ -133,9 +137,8 @@ def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config,
     # ∫e: e_int+ = e_int + T (q - q_d).
     assert L.A[nc, nc] == pytest.approx(1.0, abs=1e-9)
     assert L.B[nc, 1] == pytest.approx(T, rel=1e-6)
-    # The link observer (alpha-beta, 150 Hz, 0.7): x̂+ = (1-l1)(x̂ + T v̂) + l1 y,
-    # v̂+ = v̂ + (l2/T)(y - x̂ - T v̂).
-    l1, l2 = observer_gains(150.0, 0.7, T)
+    # The link observer (alpha-beta, the configuration's bandwidth and damping):
+    # x̂+ = (1-l1)(x̂ + T v̂) + l1 y, v̂+ = v̂ + (l2/T)(y - x̂ - T v̂).
     xi, vi = nc + 2, nc + 3
     assert np.allclose(L.A[xi, [xi, vi]], [1 - l1, T * (1 - l1)], rtol=1e-6)
     assert np.allclose(L.A[vi, [xi, vi]], [-l2 / T, 1 - l2], rtol=1e-6)
@@ -225,9 +228,23 @@ def _pencil(y: np.ndarray, order: int) -> np.ndarray:
     return np.asarray(np.linalg.eigvals(np.diag(1.0 / s) @ U.T @ Y[:, 1:] @ Vh.T))
 
 
+#: The inner loop and observers config a shipped with before the micro-motion check
+#: (docs/stability.md): its transmission mode (~81 Hz, ζ 0.26) is the least-damped mode, sharp
+#: enough for the fit to pin it; the shipped settings damp it to ζ > 0.4, below the slow modes.
+LIGHTLY_DAMPED = {"controller": {"velocity_observer": {"link_bandwidth": 150.0,
+                                                       "motor_bandwidth": 150.0},
+                                 "transmission": {"torque_gain": 3.0, "damping": 100.0}}}
+
+
 @pytest.fixture(scope="module")
-def step_runs(config_a: tuple[Config, Gains]) -> dict[str, Any]:
-    cfg, g = config_a
+def lightly_damped_a(config_a: tuple[Config, Gains]) -> tuple[Config, Gains]:
+    cfg = config_a[0].with_overrides(LIGHTLY_DAMPED)
+    return cfg, gains_for(cfg)
+
+
+@pytest.fixture(scope="module")
+def step_runs(lightly_damped_a: tuple[Config, Gains]) -> dict[str, Any]:
+    cfg, g = lightly_damped_a
     duration = 0.3
     base = _simulate(cfg, "joint1", g, T0, duration, 0.0)
     stepped = _simulate(cfg, "joint1", g, T0, duration, 2e-3)
@@ -272,13 +289,13 @@ def test_predicted_modes_match_a_simulated_step_response(step_runs: dict[str, An
     assert 0.85 * z_lo <= fit_dom.damping <= 1.15 * z_hi
 
 
-def test_unstable_configuration_diverges_and_the_shipped_one_does_not(
-        config_a: tuple[Config, Gains], step_runs: dict[str, Any]) -> None:
+def test_unstable_configuration_diverges_and_a_stable_one_does_not(
+        lightly_damped_a: tuple[Config, Gains], step_runs: dict[str, Any]) -> None:
     """Without the inner loop's damping (``controller.transmission.damping: 0``; the schema
     records that this diverged in the full simulation) the check finds the transmission mode
     outside the unit circle; the same step then grows by orders of magnitude within 0.15 s,
-    while in the shipped configuration (spectral radius < 1) it settles."""
-    cfg, g = config_a
+    while with the damping (spectral radius < 1) it settles."""
+    cfg, g = lightly_damped_a
     bad = cfg.with_overrides({"controller": {"transmission": {"damping": 0.0}}})
     res = ls.analyze_module(bad, "joint1", g, variants=[("nominal", "free")], times=[T0],
                             margins=False)[("nominal", "free")]
@@ -296,6 +313,57 @@ def test_unstable_configuration_diverges_and_the_shipped_one_does_not(
     s, b = step_runs["stepped"], step_runs["base"]
     d_ok = np.abs((s[:, 1] - b[:, 1]) / N - (s[:, 0] - b[:, 0]))
     assert float(np.max(d_ok[-50:])) < float(np.max(d_ok[:50]))   # settles
+
+
+def _transmission_mode(r: ls.ModuleStability) -> ls.Mode:
+    ld = r.points[0].least_damped
+    assert ld is not None
+    return ld
+
+
+def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
+        config_a: tuple[Config, Gains], lightly_damped_a: tuple[Config, Gains]) -> None:
+    """The ``*_micro`` checks add the hysteresis element's σ_h to the drive's stiffness (the
+    plant's for ``plant_micro``, the one a calibrated module was told for ``nominal_micro``) and
+    are skipped where there is no element. On config a the element makes the drive 6.5 times
+    stiffer for small motions; the settings config a shipped with before left the transmission
+    mode there with ζ < 0.1 (the ~100 Hz ring of docs/stability.md), the shipped ones damp it
+    to ζ > 0.25."""
+    cfg, g = config_a
+    ((ref, _),) = ls.references(cfg, [T0])
+    sigma = cfg.plant.module("joint1").transmission.hysteresis.stiffness
+    assert sigma > 0.0
+    plain = ls.operating_point(cfg, "joint1", ref, source="plant")
+    micro = ls.operating_point(cfg, "joint1", ref, source="plant_micro")
+    assert micro.plant.drive_stiffness == pytest.approx(plain.plant.drive_stiffness + sigma,
+                                                        rel=1e-12)
+    assert dataclasses.replace(micro.plant, drive_stiffness=plain.plant.drive_stiffness) \
+        == plain.plant
+    res = ls.analyze_module(cfg, "joint1", g, times=[T0], margins=False)
+    assert ("plant_micro", "free") in res and ("nominal_micro", "free") not in res
+    assert res[("plant_micro", "free")].stable
+    shipped = _transmission_mode(res[("plant_micro", "free")])
+    assert shipped.frequency_hz > 60.0 and shipped.damping > 0.25
+    old = ls.analyze_module(lightly_damped_a[0], "joint1", lightly_damped_a[1], times=[T0],
+                            margins=False, variants=[("plant", "free"), ("plant_micro", "free")])
+    spring, stiff = (_transmission_mode(old[v]) for v in old)
+    assert stiff.frequency_hz > 1.2 * spring.frequency_hz      # the mode moves up ...
+    assert stiff.damping < 0.1 < spring.damping                # ... and loses its damping
+    # A calibrated module's own element (nominal.<joint>.harmonic_drive.hysteresis).
+    told = cfg.with_overrides({"nominal": {"joint1": {"harmonic_drive": {
+        "hysteresis": {"torque": 0.5, "stiffness": 2.5e4}}}}})
+    op = ls.operating_point(told, "joint1", ref, source="nominal_micro")
+    base = ls.operating_point(told, "joint1", ref, source="nominal")
+    assert op.plant.drive_stiffness == pytest.approx(base.plant.drive_stiffness + 2.5e4,
+                                                     rel=1e-12)
+    got = ls.analyze_module(told, "joint1", gains_for(told), times=[T0], margins=False,
+                            variants=[("nominal_micro", "free")])
+    assert list(got) == [("nominal_micro", "free")]
+    assert "stiffened by its hysteresis" in got[("nominal_micro", "free")].to_dict()["model"]
+    # The ideal world has no element: no micro-motion check.
+    ideal = load_config(IDEAL_B)
+    none = ls.analyze_module(ideal, "joint1", gains_for(ideal), times=[T0], margins=False)
+    assert not any(src.endswith("_micro") for src, _ in none)
 
 
 # ----------------------------------------------------------------------------------------

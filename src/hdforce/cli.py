@@ -141,7 +141,7 @@ def _with_loop(config: Config, g: Gains) -> tuple[Gains, list[str]]:
             lines.append(f"{joint} loop: not checked: {errors[joint]}")
             continue
         for k, ((source, link), r) in enumerate(results[joint].items()):
-            label = joint if k == 0 else f"{joint} ({source} parameters, {link} link)"
+            label = joint if k == 0 else f"{joint} ({ls.variant_label(source, link)})"
             lines.append(f"{label} {r.summary()}")
     return dataclasses.replace(g, loop=section), lines
 

@@ -25,7 +25,10 @@ plant (continuous, then zero-order hold over ``T``)
     drive has no damping (``c_t = 0``: the controllers are told none). ``source="plant"``
     uses the configuration's true parameters instead (softer flexspline, heavier links, drive
     damping and internal friction; hysteresis and kinematic error left out), a robustness
-    check of the same law against the plant it actually drives.
+    check of the same law against the plant it actually drives. ``"plant_micro"`` and
+    ``"nominal_micro"`` are the same with the drive stiffened by its hysteresis element,
+    ``K_s + σ_h`` (:func:`hysteresis_stiffness`): the drive vibrating within its hysteresis
+    loop (docs/stability.md, "Micro-motion").
     The constraint torque τ_c is an exogenous input (``link="free"``): the module's decentralized
     view, in which everything the other modules and the surface do is a disturbance.
     ``link="locked"`` is the other limit, a link that a stiff constraint holds still (the other
@@ -63,10 +66,10 @@ whole). In the shipped realistic configurations there are three: z = 1 exactly, 
 integral ∫e and the force integral z_τ drive one actuator, so that at rest (plant at the
 operating point, ``e = e_τ = 0``) any split of the command between the two integrals is an
 equilibrium (a redundancy of the law's state, not a motion); z = 0, τ_prev, which eq. 14 reads
-only in ``command`` mode; and |z| = 0.517, a combination of the two velocity observers' error
-modes (both 150 Hz, ζ = 0.7) that cancels in the command. In the ideal configurations, whose
-encoders publish velocities, the observers run but are not used: all four of their modes are
-hidden.
+only in ``command`` mode; and a pair at |z| = 0.267, a combination of the two velocity
+observers' error modes (both 300 Hz, ζ = 0.7; 0.517 at 150 Hz) that cancels in the command.
+In the ideal configurations, whose encoders publish velocities, the observers run but are not
+used: all four of their modes are hidden.
 
 Note on C_f: in eqs. 9-13 C_f is the flexspline's softening coefficient (1/N·m), not a
 damping; it enters here through K_s. The nominal drive has no damping; the plant's
@@ -102,7 +105,7 @@ from hdforce.harmonic_drive import Compliance
 from hdforce.reference import ReferencePoint, TaskReference
 
 FloatArray = NDArray[np.float64]
-Source = Literal["nominal", "plant"]
+Source = Literal["nominal", "plant", "nominal_micro", "plant_micro"]
 LinkModel = Literal["free", "locked"]
 
 #: Relative size of the plant + command part of an eigenvector below which a mode is hidden.
@@ -343,7 +346,7 @@ class ModuleStability:
         d = self.worst.dominant
         ld = self.least_damped
         out: dict[str, Any] = {
-            "model": f"{self.source} parameters, {self.link} link",
+            "model": variant_label(self.source, self.link),
             "times_s": [round(p.point.t, 6) for p in self.points],
             "spectral_radius": float(self.spectral_radius),
             "spectral_radius_per_point": [float(p.spectral_radius) for p in self.points],
@@ -358,6 +361,14 @@ class ModuleStability:
             out["least_damped_mode"] = {"frequency_hz": float(ld.frequency_hz),
                                         "damping": float(ld.damping)}
         return out
+
+
+def variant_label(source: Source, link: LinkModel) -> str:
+    """What a check linearizes, in words (``hdforce gains`` and the gains file)."""
+    text = f"{_base(source)} parameters"
+    if source.endswith("_micro"):
+        text += " with the drive stiffened by its hysteresis (micro-motion)"
+    return f"{text}, {link} link"
 
 
 def _finite_or_str(x: float) -> float | str:
@@ -416,8 +427,27 @@ def references(config: Config, times: Sequence[float], step: float = 0.01
     return out
 
 
+def _base(source: Source) -> Literal["nominal", "plant"]:
+    """The parameter set a source reads: ``nominal`` or ``plant``."""
+    return "plant" if source in ("plant", "plant_micro") else "nominal"
+
+
 def _robot(config: Config, source: Source) -> RobotParams:
-    return config.nominal if source == "nominal" else config.plant
+    return config.nominal if _base(source) == "nominal" else config.plant
+
+
+def hysteresis_stiffness(mod: ModuleParams, source: Source) -> float:
+    """σ_h (N·m/rad) of the module's hysteresis element, 0 without one.
+
+    ``plant`` sources read the simulated drive's ``transmission.hysteresis``, ``nominal`` ones
+    the element a calibrated module was told (``harmonic_drive.hysteresis``). A Dahl element
+    ``ż = σ_h (δ̇ - |δ̇| z / τ_h)`` that vibrates with a small amplitude about its state is a
+    spring of stiffness ``σ_h (1 ∓ z/τ_h)`` each way, and a symmetric vibration drives z to
+    the centre, where both are σ_h: the drive is ``K_s + σ_h`` stiff for micro-motion (up to
+    ``K_s + 2 σ_h`` right after a reversal from saturation).
+    """
+    h = mod.transmission.hysteresis if _base(source) == "plant" else mod.harmonic_drive.hysteresis
+    return float(h.stiffness) if h.torque > 0.0 else 0.0
 
 
 def _link_force(dyn: ChainDynamics, mod: ModuleParams, i: int, ref: ReferencePoint,
@@ -488,14 +518,16 @@ def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
     w0 = N * qd0
     b_m = fr.motor_viscous + fr.motor_coulomb / S * _sech2(w0 / S)
     c_t = 0.0
-    if source == "plant":
+    if _base(source) == "plant":
         tr = mod.transmission
         c_t = tr.damping
         b_m += (tr.friction.coulomb + tr.friction.load * abs(tau0) / N) / S * _sech2(w0 / S)
+    K_s = drive_stiffness(mod, tau0, _base(source))
+    if source.endswith("_micro"):
+        K_s += hysteresis_stiffness(mod, source)
     plant = ModulePlant(inertia=M_ii, link_stiffness=k_q, link_damping=c_q,
                         rotor_inertia=mod.rotor_inertia, rotor_damping=b_m,
-                        drive_stiffness=drive_stiffness(mod, tau0, source), drive_damping=c_t,
-                        gear_ratio=N)
+                        drive_stiffness=K_s, drive_damping=c_t, gear_ratio=N)
     nom = config.nominal.module(joint)
     delta0 = Compliance(nom.harmonic_drive, nom.gear_ratio).deflection(tau0)
     return OperatingPoint(t=float(ref.t), q=q0, qdot=qd0, qddot=qdd0, tau=tau0, tau_d=tau_d,
@@ -880,9 +912,12 @@ def analyze_point(plant: StateSpace, law: StateSpace, steps: FloatArray, op: Ope
 
 Variant = tuple[Source, LinkModel]
 #: What :func:`analyze_module` checks by default: the nominal loop with a free link, the same
-#: with the link held by the constraint (only for a module the constraint involves) and the
-#: nominal law on the configuration's true plant parameters.
-VARIANTS: tuple[Variant, ...] = (("nominal", "free"), ("nominal", "locked"), ("plant", "free"))
+#: with the link held by the constraint (only for a module the constraint involves), the
+#: nominal law on the configuration's true plant parameters, and both again for micro-motion,
+#: the drive stiffened by its hysteresis element (:func:`hysteresis_stiffness`; only where the
+#: source has one: a calibrated module's own element, the simulated drive's).
+VARIANTS: tuple[Variant, ...] = (("nominal", "free"), ("nominal", "locked"), ("plant", "free"),
+                                 ("nominal_micro", "free"), ("plant_micro", "free"))
 
 
 def _linearized_law(config: Config, joint: str, gains: Gains,
@@ -927,7 +962,8 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     The law is linearized once per point, at its own (nominal) operating point, and closed
     with each variant's plant. ``("nominal", "locked")`` is skipped for a module whose
     constraint Jacobian column J_Φ,i is zero at every point (the constraint does not hold it),
-    ``("plant", ...)`` when the plant's parameters are the nominal ones (the same loop).
+    ``("plant", ...)`` when the plant's parameters are the nominal ones (the same loop), a
+    ``*_micro`` variant when its source has no hysteresis element for this module.
     ``baseline`` (default :func:`free_space_baseline`, made here) is τ_free of the
     constrained configurations; it must cover ``times``.
 
@@ -947,8 +983,12 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     walked = references(config, ts)
     held = constrained and any(abs(float(r.J_phi[i])) > 1e-9 for r, _ in walked)
     same_plant = config.plant == config.nominal
+    nom_mod = config.nominal.module(joint)
+    plant_mod = config.plant.module(joint)
     todo = [v for v in variants if (v[1] == "free" or held)
-            and not (v[0] == "plant" and same_plant)]
+            and not (v[0] == "plant" and same_plant)
+            and not (v[0] == "nominal_micro" and hysteresis_stiffness(nom_mod, v[0]) == 0.0)
+            and not (v[0] == "plant_micro" and hysteresis_stiffness(plant_mod, v[0]) == 0.0)]
     points: dict[Variant, list[PointStability]] = {v: [] for v in todo}
     for ref, warm in walked:
         L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,

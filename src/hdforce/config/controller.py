@@ -206,7 +206,8 @@ class VelocityObserverParams:
     frequency ``2π · bandwidth`` and the given damping ratio. Measured on the realistic config a
     (8 s, in-process lockstep): 50 Hz let the transmission mode (~35 Hz) go unstable within
     0.03 s; 150 Hz and 300 Hz gave the same force error (1.18 / 1.19 N rms), so the default is
-    150 Hz, the less noisy one.
+    150 Hz, the less noisy one. The realistic configurations set 300 Hz: it damps the
+    transmission mode of a drive that its hysteresis stiffens (docs/stability.md).
 
     Attributes
     ----------
