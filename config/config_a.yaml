@@ -91,10 +91,11 @@ simulation:
 
 controller:
   law: project
-  # The drive's hysteresis stiffens it for small motions (K_s + σ_h, 5.8e4 instead of 9e3
-  # N·m/rad): the transmission mode then sits at 100-115 Hz, where the default loop (150 Hz
-  # observers, torque gain 3, damping 100) has ζ 0.02-0.06 and rang at ~100 Hz (0.33 N of the
-  # calibrated config a's 0.38 N rms force error). These settings give ζ 0.30-0.48 there
-  # (`hdforce gains`: the micro-motion check, docs/stability.md).
+  # The drive's hysteresis stiffens it for small motions (K_s + σ_h: about 5.8e4 instead of
+  # 8.3e3 N·m/rad). With the schema's defaults (150 Hz observers, torque gain 3, damping 100)
+  # config a's transmission mode then sat at 101-116 Hz with ζ 0.02-0.06, and the calibrated
+  # config a rang at ~100 Hz (0.33 N of its 0.38 N rms force error). These settings give
+  # ζ 0.30-0.47 there in this configuration (`hdforce gains`: the micro-motion check,
+  # docs/stability.md).
   velocity_observer: {link_bandwidth: 300.0, motor_bandwidth: 300.0}
   transmission: {torque_gain: 2.0, damping: 150.0}

@@ -5,7 +5,8 @@ mass under a PD law with extra command delays), and the law's linearization agai
 of it that are known in closed form; (b) the predicted modes against a fit of a simulated step
 response of the same module (nonlinear law, nonlinear plant, integrated here, independently of
 the module's linear plant); (c) a configuration the check calls unstable diverges in that
-simulation, the shipped one does not; (d) ``hdforce gains`` prints and writes the figures, and a
+simulation, a stable one does not, and the micro-motion checks stiffen the drive by its
+hysteresis element; (d) ``hdforce gains`` prints and writes the figures, and a
 gains file without them still loads.
 """
 
@@ -230,7 +231,8 @@ def _pencil(y: np.ndarray, order: int) -> np.ndarray:
 
 #: The inner loop and observers config a shipped with before the micro-motion check
 #: (docs/stability.md): its transmission mode (~81 Hz, ζ 0.26) is the least-damped mode, sharp
-#: enough for the fit to pin it; the shipped settings damp it to ζ > 0.4, below the slow modes.
+#: enough for the fit to pin it. With the shipped settings the slow modes are the least damped
+#: (docs/stability.md's table), and the fit has nothing sharp to compare.
 LIGHTLY_DAMPED = {"controller": {"velocity_observer": {"link_bandwidth": 150.0,
                                                        "motor_bandwidth": 150.0},
                                  "transmission": {"torque_gain": 3.0, "damping": 100.0}}}
@@ -325,7 +327,7 @@ def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
         config_a: tuple[Config, Gains], lightly_damped_a: tuple[Config, Gains]) -> None:
     """The ``*_micro`` checks add the hysteresis element's σ_h to the drive's stiffness (the
     plant's for ``plant_micro``, the one a calibrated module was told for ``nominal_micro``) and
-    are skipped where there is no element. On config a the element makes the drive 6.5 times
+    are skipped where there is no element. On config a the element makes the drive about 7 times
     stiffer for small motions; the settings config a shipped with before left the transmission
     mode there with ζ < 0.1 (the ~100 Hz ring of docs/stability.md), the shipped ones damp it
     to ζ > 0.25."""

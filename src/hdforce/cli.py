@@ -68,7 +68,8 @@ class _GainsCommand:
     After the synthesis, each module's sampled loop is checked (:mod:`hdforce.loop_stability`:
     spectral radius, gain and delay margins at 8 points of the task) and one ``loop:`` line
     per module is printed and written to the gains file's ``loop`` section, followed by the
-    same check with the link held by the constraint and on the plant's true parameters.
+    same check with the link held by the constraint, on the plant's true parameters, and on
+    the drive stiffened by its hysteresis element (the plant's; a calibrated module's own).
     """
 
     def add_parser(self, subparsers: Any) -> None:

@@ -282,7 +282,7 @@ class ModuleStability:
     Attributes
     ----------
     joint : str
-    source : {"nominal", "plant"}
+    source : {"nominal", "plant", "nominal_micro", "plant_micro"}
     link : {"free", "locked"}
     points : tuple of PointStability
     """
@@ -474,7 +474,7 @@ def drive_stiffness(mod: ModuleParams, tau: float, source: Source) -> float:
     slope (eqs. 9 and 11 in series), or the catalog curve's segment for a plant drive with
     ``compliance: catalog``."""
     tr = mod.transmission
-    if source == "plant" and tr.compliance == "catalog" and tr.catalog is not None:
+    if _base(source) == "plant" and tr.compliance == "catalog" and tr.catalog is not None:
         c = tr.catalog
         a = abs(tau)
         return float(c.K1 if a < c.T1 else (c.K2 if a < c.T2 else c.K3))
@@ -491,8 +491,9 @@ def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
     joint : str
     ref : ReferencePoint
         :meth:`TaskReference.at` at the point's time.
-    source : {"nominal", "plant"}
-        Which parameters the plant is built from.
+    source : {"nominal", "plant", "nominal_micro", "plant_micro"}
+        Which parameters the plant is built from; ``*_micro`` adds the drive's hysteresis
+        stiffness σ_h to K_s (:func:`hysteresis_stiffness`).
     force_control : bool
         Whether the module controls the constraint force (τ_d = J_Φ,i f_d is then part of the
         operating torque: τ_0 = M_ii q̈ + bias_i + F_i - τ_d, eq. 17 with τ_c = τ_d).
@@ -1017,7 +1018,7 @@ def analyze(config: Config, gains: Gains, *, variants: Sequence[Variant] = VARIA
 def loop_section(results: dict[str, dict[Variant, ModuleStability]]) -> dict[str, Any]:
     """The ``loop`` section of a gains file: per module the figures of the first variant
     (the nominal loop with a free link), and under ``variants`` the others by name
-    (``nominal_locked``, ``plant_free``)."""
+    (``nominal_locked``, ``plant_free``, ``nominal_micro_free``, ``plant_micro_free``)."""
     out: dict[str, Any] = {}
     for joint, by_variant in results.items():
         items = list(by_variant.items())

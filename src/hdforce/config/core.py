@@ -194,6 +194,14 @@ def parse_config(data: Any, file: str = "<config>") -> Config:
     initial = _initial(top["initial_state"], plant, file)
     simulation = _simulation(top.get("simulation", {}), file)
     controller = _controller(top.get("controller", {}), file)
+    nyquist = 0.5 / simulation.control_period
+    for key in ("link_bandwidth", "motor_bandwidth"):
+        bw = getattr(controller.velocity_observer, key)
+        if bw >= nyquist:
+            raise ConfigError(file, f"controller.velocity_observer.{key}",
+                              f"must be below the Nyquist frequency of the control period "
+                              f"({nyquist:g} Hz for simulation.control_period "
+                              f"{simulation.control_period:g} s), got {bw:g} Hz")
     if plant.modules[0].mounting != "serial":
         raise ConfigError(file, "plant.modules[0].mounting",
                           "the first module is on the base: use serial")
