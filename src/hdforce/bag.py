@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import os
 import sqlite3
 import struct
 import time
@@ -39,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from hdforce import rosbags_flush
+from hdforce.atomic_file import replaced_atomically
 from hdforce.errors import BagError
 
 #: Storage plugins a bag can use.
@@ -296,9 +296,8 @@ class BagWriter:
         buf = StringIO()
         yaml.dump({"rosbag2_bagfile_information": info}, buf)
         meta = self.path / "metadata.yaml"
-        tmp = meta.with_suffix(".yaml.tmp")
-        tmp.write_text(buf.getvalue(), "utf8")
-        os.replace(tmp, meta)
+        with replaced_atomically(meta) as tmp:
+            tmp.write_text(buf.getvalue(), "utf8")
 
     def close(self) -> None:
         """Finish the bag: index, summary, footer and the final ``metadata.yaml``."""

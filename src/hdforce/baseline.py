@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import bisect
 import math
-import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hdforce.atomic_file import replaced_atomically
 from hdforce.errors import HdforceError
 
 FloatArray = NDArray[np.float64]
@@ -147,14 +147,10 @@ class FreeSpaceBaseline:
         target = Path(path)
         if target.suffix != ".npz":
             target = target.with_name(target.name + ".npz")
-        tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp.npz")
-        try:
+        with replaced_atomically(target) as tmp:
             np.savez(tmp, time=self.time, torque=self.torque,
                      names=np.array(self.names, dtype=np.str_),
                      fingerprint=np.array(self.fingerprint, dtype=np.str_))
-            os.replace(tmp, target)
-        finally:
-            tmp.unlink(missing_ok=True)
 
     @classmethod
     def load(cls, path: str | Path) -> FreeSpaceBaseline:

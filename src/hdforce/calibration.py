@@ -31,6 +31,7 @@ from typing import Any
 
 import yaml
 
+from hdforce.atomic_file import replaced_atomically
 from hdforce.config import Config, ConfigError, read_yaml
 from hdforce.identification import DriveFit
 
@@ -73,10 +74,9 @@ def write_calibration(path: str | Path, doc: Mapping[str, Any]) -> Path:
     """Write ``doc`` to ``path`` (atomically); the path."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text("# hdforce calibration: `hdforce identify` output; overlay with "
-                   "--calibration\n" + yaml.safe_dump(dict(doc), sort_keys=False))
-    tmp.replace(p)
+    with replaced_atomically(p) as tmp:
+        tmp.write_text("# hdforce calibration: `hdforce identify` output; overlay with "
+                       "--calibration\n" + yaml.safe_dump(dict(doc), sort_keys=False))
     return p
 
 

@@ -23,7 +23,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +31,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from hdforce.atomic_file import replaced_atomically
 from hdforce.config import Config, SynthesisParams
 from hdforce.errors import GainsError
 
@@ -159,14 +159,11 @@ def save_gains(g: Gains, path: str | Path) -> None:
     text = "# hdforce gains (hdforce gains); regenerate when controller.synthesis changes\n"
     text += yaml.safe_dump(gains_to_dict(g), sort_keys=False, default_flow_style=None,
                            width=120)
-    target = Path(path)
     # Written aside and renamed: a process reading the same cached file never sees half of it.
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text)
-        os.replace(tmp, target)
+        with replaced_atomically(path) as tmp:
+            tmp.write_text(text)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise GainsError(f"{path}: cannot write gains: {exc.strerror}") from None
 
 

@@ -366,7 +366,7 @@ class ModuleStability:
 def variant_label(source: Source, link: LinkModel) -> str:
     """What a check linearizes, in words (``hdforce gains`` and the gains file)."""
     text = f"{_base(source)} parameters"
-    if source.endswith("_micro"):
+    if _micro(source):
         text += " with the drive stiffened by its hysteresis (micro-motion)"
     return f"{text}, {link} link"
 
@@ -430,6 +430,11 @@ def references(config: Config, times: Sequence[float], step: float = 0.01
 def _base(source: Source) -> Literal["nominal", "plant"]:
     """The parameter set a source reads: ``nominal`` or ``plant``."""
     return "plant" if source in ("plant", "plant_micro") else "nominal"
+
+
+def _micro(source: Source) -> bool:
+    """Whether a source stiffens the drive by its hysteresis element."""
+    return source in ("nominal_micro", "plant_micro")
 
 
 def _robot(config: Config, source: Source) -> RobotParams:
@@ -524,7 +529,7 @@ def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
         c_t = tr.damping
         b_m += (tr.friction.coulomb + tr.friction.load * abs(tau0) / N) / S * _sech2(w0 / S)
     K_s = drive_stiffness(mod, tau0, _base(source))
-    if source.endswith("_micro"):
+    if _micro(source):
         K_s += hysteresis_stiffness(mod, source)
     plant = ModulePlant(inertia=M_ii, link_stiffness=k_q, link_damping=c_q,
                         rotor_inertia=mod.rotor_inertia, rotor_damping=b_m,
@@ -984,12 +989,10 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     walked = references(config, ts)
     held = constrained and any(abs(float(r.J_phi[i])) > 1e-9 for r, _ in walked)
     same_plant = config.plant == config.nominal
-    nom_mod = config.nominal.module(joint)
-    plant_mod = config.plant.module(joint)
     todo = [v for v in variants if (v[1] == "free" or held)
             and not (v[0] == "plant" and same_plant)
-            and not (v[0] == "nominal_micro" and hysteresis_stiffness(nom_mod, v[0]) == 0.0)
-            and not (v[0] == "plant_micro" and hysteresis_stiffness(plant_mod, v[0]) == 0.0)]
+            and not (_micro(v[0]) and hysteresis_stiffness(
+                _robot(config, v[0]).module(joint), v[0]) == 0.0)]
     points: dict[Variant, list[PointStability]] = {v: [] for v in todo}
     for ref, warm in walked:
         L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
