@@ -1,6 +1,6 @@
 """Self-calibration results: identify each configuration's drives, then run with and without.
 
-    python scripts/calibration_results.py [--configs a b] [--duration 20] [--identify 30]
+    python scripts/calibration_results.py [--configs a b] [--duration 20] [--identify 20]
                                           [--out DIR]
 
 For each configuration: ``hdforce identify`` (the excitation run in the graph, lockstep, one
@@ -23,21 +23,25 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--configs", nargs="+", default=["a", "b"])
     p.add_argument("--duration", type=float, default=20.0)
-    p.add_argument("--identify", type=float, default=30.0, help="excitation seconds")
+    p.add_argument("--identify", type=float, default=None,
+                   help="excitation seconds (default: hdforce identify's)")
     p.add_argument("--out", default="runs/calibration")
     args = p.parse_args()
 
     from hdforce.config import load_config
-    from hdforce.identify_cmd import identify
+    from hdforce.identify_cmd import EXCITATION_DURATION, identify
     from hdforce.run_cmd import execute_run
 
+    excitation = EXCITATION_DURATION if args.identify is None else args.identify
+    if not (math.isfinite(excitation) and excitation > 10.0):
+        p.error(f"--identify must be > 10 simulation seconds, got {excitation}")
     out = Path(args.out)
     rows: list[str] = []
     for c in args.configs:
         cfg = load_config(f"config/config_{c}.yaml")
         cal = out / c / "calibration.yaml"
         t0 = time.monotonic()
-        doc = identify(cfg, cal, duration=args.identify, progress=False, log=lambda s: None)
+        doc = identify(cfg, cal, duration=excitation, progress=False, log=lambda s: None)
         wall = time.monotonic() - t0
         print(f"config_{c}: identify {wall:.0f} s wall (fit {doc['identify_seconds']:.1f} s)")
         for i, j in enumerate(cfg.joint_names):

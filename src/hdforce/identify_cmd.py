@@ -6,12 +6,13 @@
 Without ``--bag`` it runs an excitation experiment in the graph: lockstep, free space (the
 constraint removed), each module tracking its own slow sinusoid of 0.5 rad about its initial
 angle (distinct frequencies, so that the load, the deflection and the wave-generator angle all
-sweep: 20-50 wave-generator revolutions per module), records it in ``<out dir>/identify/bag``
-and fits. With ``--bag`` it fits a bag that ``hdforce run`` or ``hdforce identify`` recorded
-(lockstep: the encoders and commands of every sample). Each module's fit uses that module's
-own topics only (:mod:`hdforce.identification`). It writes ``calibration.yaml``
-(:mod:`hdforce.calibration`) and one figure per module next to it. Bad input (a bag without a
-module's topics, a corrupt bag, an excitation too weak for K_fo) is one line and exit 2.
+sweep: 39-52 wave-generator revolutions per module in the default 20 s), records it in
+``<out dir>/identify/bag`` and fits. With ``--bag`` it fits a bag that ``hdforce run`` or
+``hdforce identify`` recorded (lockstep: the encoders and commands of every sample). Each
+module's fit uses that module's own topics only (:mod:`hdforce.identification`). It writes
+``calibration.yaml`` (:mod:`hdforce.calibration`) and one figure per module next to it. Bad
+input (a bag without a module's topics, a corrupt bag, an excitation too weak for K_fo) is one
+line and exit 2.
 """
 
 from __future__ import annotations
@@ -41,6 +42,10 @@ from hdforce.identification import (
 EXCITATION_AMPLITUDE = 0.5
 #: Command timeout (wall s) of the excitation run (lockstep).
 EXCITATION_COMMAND_TIMEOUT = 30.0
+#: Default excitation length (simulation s). 20 s fit K_fo within 0.1 % and the hysteresis
+#: element within 7 % of a 30 s excitation's values, in two thirds of its simulated time
+#: (docs/calibration.md, "Why 20 s").
+EXCITATION_DURATION = 20.0
 #: Excitation frequencies (rad/s) of modules 1, 2, 3, ... (incommensurate).
 EXCITATION_OMEGAS = (0.5, 0.37, 0.29, 0.23, 0.19, 0.16)
 
@@ -200,7 +205,8 @@ def plot_fit(rec: list[ModuleRecording], config: Config, fit: DriveFit, path: Pa
 TRUTH_DECIMATION = 100
 
 
-def identify(config: Config, out: Path, *, bag: Path | None = None, duration: float = 30.0,
+def identify(config: Config, out: Path, *, bag: Path | None = None,
+             duration: float = EXCITATION_DURATION,
              in_process: bool = False, progress: bool = True,
              log: Any = print) -> dict[str, Any]:
     """Run (or read) the excitation, fit each module and write ``out``; the document."""
@@ -266,7 +272,7 @@ class _IdentifyCommand:
         p.add_argument("--out", required=True, help="calibration YAML to write")
         p.add_argument("--bag", default=None,
                        help="fit this recorded run instead of running the excitation")
-        p.add_argument("--duration", type=float, default=30.0,
+        p.add_argument("--duration", type=float, default=EXCITATION_DURATION,
                        help="excitation length (simulation seconds)")
         p.add_argument("--in-process", action="store_true")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
