@@ -10,6 +10,7 @@ Needs root (``ip netns``); skipped otherwise.
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import subprocess
@@ -21,7 +22,7 @@ from typing import Any
 import pytest
 from conftest import offline_baseline, ros_env
 
-from hdforce.config import Config, load_config
+from hdforce.config import Config, load_config, parse_config
 
 DURATION = 1.5
 WINDOW = (0.5, DURATION)
@@ -120,10 +121,16 @@ def test_a_cut_link_is_a_fault_and_the_run_goes_on(setup: dict[str, Any]) -> Non
 @pytest.mark.e2e
 @pytest.mark.timeout(600)
 def test_ctrl_c_removes_the_namespaces(setup: dict[str, Any]) -> None:
+    # Free space (no baseline to compute first) and 60 simulated seconds: however loaded the
+    # machine, the run is still going when Ctrl-C comes. With the 1.5 s of the other tests a
+    # run on a loaded CI machine once ended before it, and exited 0.
+    raw = copy.deepcopy(setup["cfg"].raw)
+    raw["constraint"] = {"type": "none"}
+    free = parse_config(raw, setup["cfg"].path).save(setup["tmp"] / "config_a_free.yaml")
     env = {**ros_env(), "HDFORCE_CACHE_DIR": str(setup["tmp"] / "cache")}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hdforce.cli", "run", "--config", str(setup["cfg"].path),
-         "--duration", str(DURATION), "--out", str(setup["tmp"] / "sigint"), "--hosts", "netns",
+        [sys.executable, "-m", "hdforce.cli", "run", "--config", str(free.path),
+         "--duration", "60", "--out", str(setup["tmp"] / "sigint"), "--hosts", "netns",
          "--quiet", "--no-bag"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
         text=True)
     prefix = ""
@@ -136,6 +143,7 @@ def test_ctrl_c_removes_the_namespaces(setup: dict[str, Any]) -> None:
         assert prefix.startswith("hdf"), prefix
         time.sleep(3.0)                   # the nodes are starting or running
         assert leftovers(prefix)
+        assert proc.poll() is None, "the run ended before Ctrl-C"
         proc.send_signal(signal.SIGINT)
         rest = proc.communicate(timeout=120)[0]
     finally:
