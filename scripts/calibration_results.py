@@ -29,12 +29,15 @@ def main() -> int:
     args = p.parse_args()
 
     from hdforce.config import load_config
-    from hdforce.identify_cmd import EXCITATION_DURATION, identify
+    from hdforce.errors import HdforceError
+    from hdforce.identify_cmd import EXCITATION_DURATION, check_excitation_duration, identify
     from hdforce.run_cmd import execute_run
 
-    excitation = EXCITATION_DURATION if args.identify is None else args.identify
-    if not (math.isfinite(excitation) and excitation > 10.0):
-        p.error(f"--identify must be > 10 simulation seconds, got {excitation}")
+    try:
+        excitation = check_excitation_duration(
+            EXCITATION_DURATION if args.identify is None else args.identify, "--identify")
+    except HdforceError as exc:
+        p.error(str(exc))
     out = Path(args.out)
     rows: list[str] = []
     for c in args.configs:

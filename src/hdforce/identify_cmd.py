@@ -50,6 +50,14 @@ EXCITATION_DURATION = 20.0
 EXCITATION_OMEGAS = (0.5, 0.37, 0.29, 0.23, 0.19, 0.16)
 
 
+def check_excitation_duration(seconds: float, what: str) -> float:
+    """``seconds`` if it is a usable excitation length, else HdforceError naming ``what``."""
+    if not (math.isfinite(seconds) and seconds > 10.0):
+        raise HdforceError(f"{what} must be > 10 simulation seconds (the excitation starts "
+                           f"with a 2 s blend), got {seconds}")
+    return seconds
+
+
 def excitation_config(config: Config) -> Config:
     """``config`` with the task replaced by the identification excitation (free space)."""
     raw = copy.deepcopy(config.raw)
@@ -278,9 +286,7 @@ class _IdentifyCommand:
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(self, args: argparse.Namespace) -> int:
-        if not (math.isfinite(args.duration) and args.duration > 10.0):
-            raise HdforceError(f"--duration must be > 10 simulation seconds (the excitation "
-                               f"starts with a 2 s blend), got {args.duration}")
+        check_excitation_duration(args.duration, "--duration")
         config = load_config(args.config)
         bag = Path(args.bag) if args.bag else None
         if bag is not None and not bag.exists():
