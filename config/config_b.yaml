@@ -93,5 +93,9 @@ controller:
   # config a rang at ~100 Hz (0.33 N of its 0.38 N rms force error). These settings give
   # ζ 0.34-0.46 there in this configuration (`hdforce gains`: the micro-motion check,
   # docs/stability.md).
-  velocity_observer: {link_bandwidth: 300.0, motor_bandwidth: 300.0}
+  # The link velocity comes from the module's own torque balance (τ̂ and the nominal link model)
+  # above 35 Hz and from the encoder below: the 20-bit encoder's noise, which the 300 Hz
+  # tracking observer passed on to the inner loop's damping (150 N·m·s/rad × 3.4e-3 rad/s),
+  # falls about 10x (docs/calibration.md, "The model-based link observer").
+  velocity_observer: {link_bandwidth: 35.0, link_input: torque, motor_bandwidth: 300.0}
   transmission: {torque_gain: 2.0, damping: 150.0}

@@ -540,9 +540,9 @@ def test_bad_parameter_is_one_line_config_error(ros_context: Context) -> None:
 def test_parameters_override_the_simulation_section(ros_context: Context) -> None:
     from hdforce.errors import ConfigError
 
-    # config a's 300 Hz velocity observers need a period under 1/600 s: at 2 ms the whole
+    # config a's 300 Hz motor-side velocity observer needs a period under 1/600 s: at 2 ms the whole
     # configuration is refused, naming the key (the modules could not run it)
-    with pytest.raises(ConfigError, match=r"controller.velocity_observer.link_bandwidth: must be "
+    with pytest.raises(ConfigError, match=r"controller.velocity_observer.motor_bandwidth: must be "
                                           r"below the Nyquist frequency"):
         SimBridgeNode(load_config(CONFIG_A), control_period=0.002, context=ros_context)
     cfg = load_config(CONFIG_A).with_overrides({"controller": {"velocity_observer": {

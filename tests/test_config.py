@@ -111,7 +111,7 @@ def _set(raw: dict[str, Any], path: list[Any], value: Any) -> dict[str, Any]:
     (["simulation", "seed"], -1, "simulation.seed", "must be >= 0"),
     (["controller", "rate_hz"], 1000.0, "controller.rate_hz",
      "the control rate is 1 / simulation.control_period"),
-    (["simulation", "control_period"], 0.002, "controller.velocity_observer.link_bandwidth",
+    (["simulation", "control_period"], 0.002, "controller.velocity_observer.motor_bandwidth",
      "must be below the Nyquist frequency of the control period (250 Hz"),
     (["controller", "rbf", "h", "centers"], [[0, 0, 0]], "controller.rbf.h.centers",
      "must be a list of 7 centers"),

@@ -33,7 +33,8 @@ from hdforce.controller_gains import gains_for
 from hdforce.dynamics import ChainDynamics
 from hdforce.gains import Gains, load_gains, save_gains
 from hdforce.harmonic_drive import Compliance
-from hdforce.velocity_observer import observer_gains
+from hdforce.reference import TaskReference
+from hdforce.velocity_observer import model_observer_gains, observer_gains
 
 CONFIG_A = "config/config_a.yaml"
 IDEAL_B = "config/ideal/config_b.yaml"
@@ -110,20 +111,27 @@ def config_a() -> tuple[Config, Gains]:
     return cfg, gains_for(cfg)
 
 
+#: config a with the tracking link observer it shipped with until the model observer
+TRACKING = {"controller": {"velocity_observer": {"link_input": "none", "link_bandwidth": 300.0}}}
+
+
 def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config, Gains]
                                                          ) -> None:
-    cfg, g = config_a
+    cfg = config_a[0].with_overrides(TRACKING)
+    g = gains_for(cfg)
     T = cfg.simulation.control_period
     P, L, op, steps = ls.linearize(cfg, "joint1", g, T0)
     nc = g.A_c.shape[0]
     # The hidden modes: z = 1 (∫e and z_τ redundant: the eigenvector is theirs and x_c's),
-    # z = 0 (τ_prev, unused in "consistent" mode), one observer-error pair; all else visible.
+    # z = 0 (τ_prev, unused in "consistent" mode; d̂_l and a_l, which only a model link
+    # observer reads), one observer-error pair; all else visible.
     vis, hid = ls.modes(P, L, steps)
     obs = cfg.controller.velocity_observer
     assert obs.link_bandwidth == obs.motor_bandwidth      # one error pair, shared
     l1, l2 = observer_gains(obs.link_bandwidth, obs.damping, T)
     err = abs(np.linalg.eigvals(np.array([[1 - l1, T * (1 - l1)], [-l2 / T, 1 - l2]]))[0])
-    assert sorted(round(abs(z), 4) for z in hid) == [0.0, round(err, 4), round(err, 4), 1.0]
+    assert sorted(round(abs(z), 4) for z in hid) == [0.0, 0.0, 0.0, round(err, 4),
+                                                      round(err, 4), 1.0]
     assert max(abs(z) for z in vis) < 1.0
     M = ls.closed_loop(P, L)
     w, V = np.linalg.eig(M)
@@ -152,6 +160,40 @@ def test_law_linearization_matches_its_closed_form_parts(config_a: tuple[Config,
     # The plant's drive stiffness is eq. 13's slope at the operating torque.
     assert op.plant.drive_stiffness == pytest.approx(K_s, rel=1e-12)
     assert 7000.0 < K_s < 10000.0      # between eq. 13's value at 0 N·m and K_fo
+
+
+def test_linearized_model_link_observer_matches_its_closed_form(
+        config_a: tuple[Config, Gains]) -> None:
+    """Config a as shipped (``link_input: torque``): the link observer's rows of the
+    linearized law are the third-order predictor-corrector's, and its error modes are visible
+    (they no longer pair with the motor observer's)."""
+    cfg, g = config_a
+    T = cfg.simulation.control_period
+    P, L, op, steps = ls.linearize(cfg, "joint1", g, T0)
+    nc = g.A_c.shape[0]
+    obs = cfg.controller.velocity_observer
+    assert obs.link_input == "torque"
+    vis, hid = ls.modes(P, L, steps)
+    assert sorted(round(abs(z), 4) for z in hid) == [0.0, 0.0, 1.0]
+    assert max(abs(z) for z in vis) < 1.0
+    l1, l2, l3 = model_observer_gains(obs.link_bandwidth, obs.damping, T)
+    # x_p = x̂ + T v̂ + T²/2 (a + d̂);  x̂+ = x_p + l1 r, v̂+ = v_p + l2/T r, d̂+ = d̂ + l3/T² r
+    xi, vi, di, ai = nc + 2, nc + 3, nc + 7, nc + 8
+    h = 0.5 * T * T
+    cols = [xi, vi, di, ai]
+    np.testing.assert_allclose(L.A[xi, cols], [1 - l1, T * (1 - l1), h * (1 - l1),
+                                               h * (1 - l1)], rtol=1e-6)
+    np.testing.assert_allclose(L.A[vi, cols], [-l2 / T, 1 - l2, T * (1 - l2 / 2),
+                                               T * (1 - l2 / 2)], rtol=1e-6)
+    np.testing.assert_allclose(L.A[di, cols], [-l3 / T**2, -l3 / T, 1 - l3 / 2, -l3 / 2],
+                               rtol=1e-6)
+    np.testing.assert_allclose(L.B[[xi, vi, di], 1], [l1, l2 / T, l3 / T**2], rtol=1e-6)
+    # a_l = (τ̂ - demand) / M_0: τ̂ of eq. 14 has the slope K_s / N in θ_m
+    N = cfg.nominal.module("joint1").gear_ratio
+    K_s = Compliance(cfg.nominal.module("joint1").harmonic_drive, N).stiffness(op.tau)
+    M0, _ = JointModuleLaw(cfg, "joint1", g, None).nominal.terms(op.q, op.qdot,
+                                                                 TaskReference(cfg).at(op.t))
+    assert L.B[ai, 0] == pytest.approx(K_s / N / M0, rel=1e-3)
 
 
 # ----------------------------------------------------------------------------------------
@@ -234,6 +276,7 @@ def _pencil(y: np.ndarray, order: int) -> np.ndarray:
 #: enough for the fit to pin it. With the shipped settings the slow modes are the least damped
 #: (docs/stability.md's table), and the fit has nothing sharp to compare.
 LIGHTLY_DAMPED = {"controller": {"velocity_observer": {"link_bandwidth": 150.0,
+                                                       "link_input": "none",
                                                        "motor_bandwidth": 150.0},
                                  "transmission": {"torque_gain": 3.0, "damping": 100.0}}}
 

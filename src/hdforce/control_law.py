@@ -46,7 +46,7 @@ from hdforce.gains import Gains
 from hdforce.rbf import RbfCompensator
 from hdforce.rbf_centers import module_rbf_params
 from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
-from hdforce.velocity_observer import VelocityObserver
+from hdforce.velocity_observer import ModelVelocityObserver, VelocityObserver
 
 FloatArray = NDArray[np.float64]
 
@@ -277,7 +277,11 @@ class JointModuleLaw:
         # Centers on the region this module's inputs visit (hdforce.rbf_centers).
         self.rbf = RbfCompensator(module_rbf_params(config, joint), 1.0)
         obs = ctrl.velocity_observer
-        self.link_observer = VelocityObserver(obs.link_bandwidth, obs.damping)
+        self.link_observer: VelocityObserver | ModelVelocityObserver
+        if obs.link_input == "torque":
+            self.link_observer = ModelVelocityObserver(obs.link_bandwidth, obs.damping)
+        else:
+            self.link_observer = VelocityObserver(obs.link_bandwidth, obs.damping)
         self.motor_observer = VelocityObserver(obs.motor_bandwidth, obs.damping)
         self.gains = gains
         A_c, B_c, C_c, D_c = gains.A_c, gains.B_c, gains.C_c, gains.D_c
@@ -310,6 +314,9 @@ class JointModuleLaw:
         self.e_int = 0.0
         self.z_tau = 0.0
         self.last_motor_torque = 0.0
+        #: the link's acceleration over the coming period from the module's own torque
+        #: balance (rad/s²): the feedforward of a ``torque`` link observer
+        self.link_accel = 0.0
         self.last_command: ModuleCommand | None = None
         self.steps = 0
 
@@ -321,6 +328,7 @@ class JointModuleLaw:
         self.e_int = 0.0
         self.z_tau = 0.0
         self.last_motor_torque = 0.0
+        self.link_accel = 0.0
         self.last_command = None
         self.steps = 0
         self.rbf.reset()
@@ -394,7 +402,11 @@ class JointModuleLaw:
         t = sample.stamp
         q = sample.link_angle
         # Velocities: the module's own observers unless the encoders publish velocities.
-        qdot = self.link_observer.update(q, dt)
+        lo = self.link_observer
+        if isinstance(lo, ModelVelocityObserver):
+            qdot = lo.update(q, dt, self.link_accel)
+        else:
+            qdot = lo.update(q, dt)
         w_m = self.motor_observer.update(sample.motor_angle, dt)
         if not math.isnan(sample.link_velocity):
             qdot = sample.link_velocity
@@ -479,6 +491,8 @@ class JointModuleLaw:
         if self.force_control and not saturated:
             self.z_tau += self.k_tau * e_tau * dt
         self.last_motor_torque = tau_m
+        # The link's torque balance (eqs. 20-21 with τ̂ of eq. 14) for the link observer.
+        self.link_accel = (tau_hat - demand) / M0
         self.steps += 1
         tele = ModuleTelemetry(
             tau_hat=tau_hat, tau_c_hat=tau_c_hat, tau_d=tau_d, f_d=f_d, q_d=q_d,

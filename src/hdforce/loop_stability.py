@@ -42,10 +42,11 @@ timing
 law
     :meth:`hdforce.control_law.JointModuleLaw.update` itself, linearized by central finite
     differences on deep copies: its state ``s = [x_c (n_c), ∫e, z_τ, x̂_link, v̂_link,
-    x̂_motor, v̂_motor, τ_m,prev]`` (the LMI controller of eqs. 45/57-60 from
+    x̂_motor, v̂_motor, τ_m,prev, d̂_link, a_link]`` (the LMI controller of eqs. 45/57-60 from
     :func:`hdforce.controller_gains.gains_for`, the position integral, the force integral,
     both velocity observers of :mod:`hdforce.velocity_observer`, the previous command that
-    eq. 14 uses in ``command`` mode) and its inputs ``y = [θ_m, q]`` (plus ``[θ̇_m, q̇]`` when
+    eq. 14 uses in ``command`` mode, a model link observer's unmodelled acceleration and the
+    link acceleration it is fed) and its inputs ``y = [θ_m, q]`` (plus ``[θ̇_m, q̇]`` when
     the encoders publish velocities: the ideal configurations), giving
     ``s_k+1 = A_L s_k + B_L y_k``, ``u_k = C_L s_k + D_L y_k`` with the nominal model, the
     estimate of eq. 14, the feedforwards, the inner transmission loop (torque_gain, damping)
@@ -62,14 +63,16 @@ command: the plant and the command never see them, whatever the gain or the dela
 command. They are reported (``hidden``) and left out of the spectral radius, which is taken
 over the modes visible in the plant state or the command (test: that part of the eigenvector,
 every state measured in its finite-difference step, is below ``HIDDEN_TOLERANCE`` of the
-whole). In the shipped realistic configurations there are three: z = 1 exactly, because the position
-integral ∫e and the force integral z_τ drive one actuator, so that at rest (plant at the
-operating point, ``e = e_τ = 0``) any split of the command between the two integrals is an
-equilibrium (a redundancy of the law's state, not a motion); z = 0, τ_prev, which eq. 14 reads
-only in ``command`` mode; and a pair at |z| = 0.267, a combination of the two velocity
-observers' error modes (both 300 Hz, ζ = 0.7; 0.517 at 150 Hz) that cancels in the command.
-In the ideal configurations, whose encoders publish velocities, the observers run but are not
-used: all four of their modes are hidden.
+whole). In the shipped realistic configurations there are three: z = 1 exactly, because the
+position integral ∫e and the force integral z_τ drive one actuator, so that at rest (plant at
+the operating point, ``e = e_τ = 0``) any split of the command between the two integrals is an
+equilibrium (a redundancy of the law's state, not a motion); and z = 0 twice, τ_prev, which
+eq. 14 reads only in ``command`` mode. With the tracking link observer the realistic
+configurations had until the model observer (``link_input: none``, 300 Hz like the motor's)
+there were three more: a pair at |z| = 0.267, a combination of the two observers' identical
+error modes that cancels in the command, and z = 0 for d̂_l and a_l, which only a model link
+observer reads. In the ideal configurations, whose encoders publish velocities, the
+observers run but are not used: all four of their modes are hidden.
 
 Note on C_f: in eqs. 9-13 C_f is the flexspline's softening coefficient (1/N·m), not a
 damping; it enters here through K_s. The nominal drive has no damping; the plant's
@@ -103,6 +106,7 @@ from hdforce.dynamics import ChainDynamics
 from hdforce.gains import Gains
 from hdforce.harmonic_drive import Compliance
 from hdforce.reference import ReferencePoint, TaskReference
+from hdforce.velocity_observer import ModelVelocityObserver
 
 FloatArray = NDArray[np.float64]
 Source = Literal["nominal", "plant", "nominal_micro", "plant_micro"]
@@ -115,7 +119,7 @@ GAIN_SEARCH_MAX = 1.0e3
 DELAY_SEARCH_MAX = 200
 #: Finite-difference steps of the law's state [x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev]
 #: (the controller-state step is used for every x_c entry) and of its inputs.
-_STATE_STEPS = (1e-7, 1e-8, 1e-6, 1e-7, 1e-6, 1e-5, 1e-4, 1e-6)
+_STATE_STEPS = (1e-7, 1e-8, 1e-6, 1e-7, 1e-6, 1e-5, 1e-4, 1e-6, 1e-3, 1e-3)
 _INPUT_STEPS = (1e-5, 1e-7, 1e-4, 1e-6)          # θ_m, q, θ̇_m, q̇
 _PLANT_SCALES = (1e-7, 1e-6, 1e-5, 1e-4)         # q, q̇, θ_m, θ̇_m
 _COMMAND_SCALE = 1e-6
@@ -631,10 +635,13 @@ def free_space_baseline(config: Config, duration: float, step: float = 0.01
 
 
 def law_state(law: JointModuleLaw) -> FloatArray:
-    """The law's linearized state ``[x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev]``."""
+    """The law's linearized state ``[x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev, d̂_l, a_l]``
+    (d̂_l: a ``torque`` link observer's unmodelled acceleration, 0 for a tracking observer;
+    a_l: the link acceleration the law holds for that observer's next prediction)."""
     lo, mo = law.link_observer, law.motor_observer
     return np.array([*law.x_c.tolist(), law.e_int, law.z_tau, lo.angle, lo.velocity,
-                     mo.angle, mo.velocity, law.last_motor_torque])
+                     mo.angle, mo.velocity, law.last_motor_torque,
+                     getattr(lo, "disturbance", 0.0), law.link_accel])
 
 
 def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
@@ -643,13 +650,17 @@ def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
     law.x_c[:] = s[:nc]
     law.e_int = float(s[nc])
     law.z_tau = float(s[nc + 1])
-    law.link_observer.initialized = True
-    law.link_observer.angle = float(s[nc + 2])
-    law.link_observer.velocity = float(s[nc + 3])
-    law.motor_observer.initialized = True
-    law.motor_observer.angle = float(s[nc + 4])
-    law.motor_observer.velocity = float(s[nc + 5])
+    lo, mo = law.link_observer, law.motor_observer
+    lo.initialized = True
+    lo.angle = float(s[nc + 2])
+    lo.velocity = float(s[nc + 3])
+    mo.initialized = True
+    mo.angle = float(s[nc + 4])
+    mo.velocity = float(s[nc + 5])
     law.last_motor_torque = float(s[nc + 6])
+    if isinstance(lo, ModelVelocityObserver):
+        lo.disturbance = float(s[nc + 7])
+    law.link_accel = float(s[nc + 8])
 
 
 def law_steps(law: JointModuleLaw) -> FloatArray:
@@ -707,7 +718,7 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
     theta0 = N * (op.q + op.deflection)
     w0 = N * op.qdot
     nc = law.nc
-    s0 = np.zeros(nc + 7)
+    s0 = np.zeros(nc + 9)
     s0[nc + 2] = op.q - dt * op.qdot
     s0[nc + 3] = op.qdot
     s0[nc + 4] = theta0 - dt * w0
@@ -719,6 +730,11 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
         set_law_state(trial, s0)
         cmd = trial.update(_sample(op.t, y0), dt)
         s0[nc + 6] = cmd.motor_torque
+        # The link acceleration the law holds there, and (a ``torque`` link observer) the
+        # disturbance that cancels it, so that the observer predicts the operating angles.
+        s0[nc + 8] = trial.link_accel
+        if isinstance(law.link_observer, ModelVelocityObserver):
+            s0[nc + 7] = -trial.link_accel
     if cmd.telemetry.saturated or cmd.telemetry.estimate_flag:
         raise ValueError(f"{joint}: at t = {op.t:g} s the motor command "
                          f"({cmd.motor_torque:.4g} N·m) saturates or the torque estimate is "

@@ -217,6 +217,14 @@ class VelocityObserverParams:
         Motor-side encoder observer (Hz).
     damping : float
         Damping ratio of both observers.
+    link_input : {"none", "torque"}
+        ``none``: the link-side observer differences the encoder alone. ``torque``: a
+        third-order observer (:class:`hdforce.velocity_observer.ModelVelocityObserver`) fed
+        the link's acceleration from the module's own torque balance,
+        ``(τ̂ - bias_i - F_i0) / M_i0`` (the torque estimate of eq. 14 and the nominal model
+        of eqs. 20-21), with ``link_bandwidth`` its bandwidth. Above it the velocity comes
+        from that balance instead of the encoder's differences: the encoder's counts and
+        noise reach the damping of the inner loop about 10x less (docs/calibration.md).
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
@@ -224,6 +232,7 @@ class VelocityObserverParams:
     link_bandwidth: Positive = 150.0
     motor_bandwidth: Positive = 150.0
     damping: Positive = 0.7
+    link_input: Annotated[Literal["none", "torque"], STR] = "none"
 
 
 @dataclass(frozen=True)
