@@ -125,8 +125,9 @@ controller:
   # ζ 0.13-0.52 there in this configuration (`hdforce gains`: the micro-motion check,
   # docs/stability.md).
   # The link velocity comes from the module's own torque balance (τ̂ and the nominal link model)
-  # above 35 Hz and from the encoder below: the 20-bit encoder's noise, which the 300 Hz
-  # tracking observer passed on to the inner loop's damping (150 N·m·s/rad × 3.4e-3 rad/s),
-  # falls about 10x (docs/calibration.md, "The model-based link observer").
-  velocity_observer: {link_bandwidth: 35.0, link_input: torque, motor_bandwidth: 300.0}
+  # above the link observer's bandwidth and from the encoder below (docs/calibration.md, "The
+  # model-based link observer"). Configs a and b use 35 Hz; here joint3's light link (M_33
+  # 0.12 kg·m², its spring mode sqrt(K/M_33) at 46 Hz) made the locked-link check unstable at
+  # 35 Hz (18 Hz, ζ -0.25) and nearly so at 50 Hz (ζ 0.004); 70 Hz gives ζ 0.27 (`hdforce gains`).
+  velocity_observer: {link_bandwidth: 70.0, link_input: torque, motor_bandwidth: 300.0}
   transmission: {torque_gain: 2.0, damping: 150.0}

@@ -415,6 +415,22 @@ def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
 # (d) hdforce gains and the gains file
 
 
+@pytest.mark.parametrize("name", ["config_a", "config_b", "config_c"])
+def test_every_shipped_realistic_module_is_stable_in_every_check(name: str) -> None:
+    """Nominal (free and, where the constraint holds the link, locked), plant and micro-motion
+    checks at the task's eight points: the loops the shipped realistic configurations run,
+    with the model-based link observer (``link_input: torque``), whose error modes a held link
+    can destabilize (docs/stability.md)."""
+    cfg = load_config(Path(CONFIG_A).parent / f"{name}.yaml")
+    g = gains_for(cfg)
+    baseline = ls.free_space_baseline(cfg, max(ls.task_times(cfg)) + 1.0)
+    for joint in cfg.joint_names:
+        checks = ls.analyze_module(cfg, joint, g, baseline=baseline, margins=False)
+        assert ("plant_micro", "free") in checks
+        for (source, link), result in checks.items():
+            assert result.stable, f"{name} {joint} {source}/{link}: {result.spectral_radius}"
+
+
 def test_cli_gains_prints_the_loop_line_and_writes_it(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "g.yaml"
