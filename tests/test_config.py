@@ -4,6 +4,7 @@ input fails with one line naming the file, the key and the problem."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,13 @@ def test_paper_configurations_load() -> None:
     c = load_config("config/config_c.yaml")
     assert a.joint_names == b.joint_names == ("joint1", "joint2")
     assert c.joint_names == ("joint1", "joint2", "joint3") and c.constraint.type == "line"
-    assert a.controller == c.controller  # the same controller section for c
+    # the same controller section for c, but for its link observer's bandwidth (its light third
+    # link needs 70 Hz: docs/stability.md, "A held link")
+    assert c.controller.velocity_observer.link_bandwidth == 70.0
+    assert dataclasses.replace(
+        c.controller, velocity_observer=dataclasses.replace(
+            c.controller.velocity_observer,
+            link_bandwidth=a.controller.velocity_observer.link_bandwidth)) == a.controller
     assert a.plant.module("joint2").mounting == "base"
     assert b.plant.module("joint2").mounting == "serial"
     assert a.constraint.type == "line" and b.constraint.type == "joint_cosine"
