@@ -180,13 +180,6 @@ class TorqueEstimator:
             ke += amp * math.sin(order * motor_angle + phase)
         return ke
 
-    def kinematic_error_slope(self, motor_angle: float) -> float:
-        """d ke / d theta_m (rad of link per rad of motor) at ``motor_angle``; 0 without one."""
-        slope = 0.0
-        for order, amp, phase in self._ke:
-            slope += amp * order * math.cos(order * motor_angle + phase)
-        return slope
-
     def _hysteresis(self, delta_meas: float, ke: float) -> float:
         """One exact Dahl step on the filtered deflection; the element's torque (N·m)."""
         if math.isnan(self._delta_f):
