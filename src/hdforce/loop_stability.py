@@ -117,7 +117,8 @@ HIDDEN_TOLERANCE = 1e-6
 #: Largest gain factor searched (each way) and largest extra delay counted.
 GAIN_SEARCH_MAX = 1.0e3
 DELAY_SEARCH_MAX = 200
-#: Finite-difference steps of the law's state [x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev]
+#: Finite-difference steps of the law's state [x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev,
+#: d̂_l, a_l]
 #: (the controller-state step is used for every x_c entry) and of its inputs.
 _STATE_STEPS = (1e-7, 1e-8, 1e-6, 1e-7, 1e-6, 1e-5, 1e-4, 1e-6, 1e-3, 1e-3)
 _INPUT_STEPS = (1e-5, 1e-7, 1e-4, 1e-6)          # θ_m, q, θ̇_m, q̇
@@ -641,7 +642,8 @@ def law_state(law: JointModuleLaw) -> FloatArray:
     lo, mo = law.link_observer, law.motor_observer
     return np.array([*law.x_c.tolist(), law.e_int, law.z_tau, lo.angle, lo.velocity,
                      mo.angle, mo.velocity, law.last_motor_torque,
-                     getattr(lo, "disturbance", 0.0), law.link_accel])
+                     lo.disturbance if isinstance(lo, ModelVelocityObserver) else 0.0,
+                     law.link_accel])
 
 
 def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
