@@ -31,6 +31,7 @@ from hdforce.config import (
 from hdforce.estimator import TorqueEstimator
 from hdforce.identification import (
     IdentificationError,
+    IdentificationOptions,
     ModuleRecording,
     causal_lowpass,
     dahl_response,
@@ -367,3 +368,49 @@ def test_brake_times_from_a_runs_fault_record() -> None:
                                                                     "joint2": 8.0}
     assert brake_times({}) == {}
     assert brake_times({"hdforce.loop_json": "not json"}) == {}
+
+
+def test_weak_parameters_take_a_parameter_left_on_a_bound_first() -> None:
+    from hdforce.identification import _at_bound, _weak_parameters
+
+    mod = load_config(CONFIG_A).nominal.module("joint2")
+    # the fit that dropped config a's joint2 hysteresis element: the rotor's viscous
+    # friction at its bound 0, the element diverged (its torque unidentified)
+    values = {"K_fo": 8965.0, "C_f": 0.0438, "motor_viscous": 6e-32, "motor_coulomb": 6.3e-4,
+              "hysteresis_torque": 2.0e4, "hysteresis_stiffness": 37.0}
+    errors = {"K_fo": 19.0, "C_f": 0.0029, "motor_viscous": 3.2e-6, "motor_coulomb": 5.5e-5,
+              "hysteresis_torque": math.inf, "hysteresis_stiffness": 11.0}
+    assert _at_bound(values, mod) == {"motor_viscous"}
+    assert _weak_parameters(values, errors, IdentificationOptions(),
+                            _at_bound(values, mod)) == ["motor_viscous"]
+    # without one on a bound, the least identified goes first, as before
+    inside = dict(values, motor_viscous=1e-5)
+    assert _at_bound(inside, mod) == set()
+    assert _weak_parameters(inside, errors, IdentificationOptions(),
+                            _at_bound(inside, mod)) == ["hysteresis_torque"]
+
+
+def test_identify_in_the_graph_fits_every_drive_of_config_a(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    """`hdforce identify --in-process` on the realistic config a: every module's drive.
+
+    This excitation's joint2 fit once fell into a minimum without its hysteresis element (the
+    rotor's viscous friction at 0 while the element diverged; C_f 0.051 for the plant's
+    0.010, residual 9 % of the torque); the refit from the first guesses with the bound
+    parameter held finds 1.04 N·m and 2.9 %.
+    """
+    from hdforce.identify_cmd import identify
+
+    monkeypatch.setenv("HDFORCE_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = load_config(CONFIG_A)
+    doc = identify(cfg, tmp_path / "calibration.yaml", in_process=True, progress=False,
+                   log=lambda s: None)
+    for i, j in enumerate(cfg.joint_names):
+        plant = cfg.plant.modules[i]
+        hd = doc["nominal"][j]["harmonic_drive"]
+        fit = doc["fit"][j]
+        k = plant.harmonic_drive.K_fo
+        assert abs(hd["K_fo"] - k) < 0.03 * k, (j, hd["K_fo"])
+        assert hd.get("hysteresis", {}).get("torque", 0.0) > 0.1, (j, fit)
+        assert fit["residual_rms"] < 0.05 * fit["torque_rms"], (j, fit)

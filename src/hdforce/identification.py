@@ -37,7 +37,9 @@ Identifiability. A parameter whose standard error exceeds ``relative_se_limit`` 
 (or, for the kinematic-error harmonics, whose amplitude is below ``ke_significance`` standard
 errors) is *not identified*: it is reported by name with its standard error
 (:attr:`DriveFit.not_identified`), held at its nominal value (C_f, rotor friction) or left out
-(a kinematic-error harmonic, hysteresis, damping), and the fit is repeated without it. K_fo
+(a kinematic-error harmonic, hysteresis, damping), and the fit is repeated without it. A
+parameter the fit left on a bound goes first; each refit also restarts from the first guesses
+and keeps the lower residual (a bad minimum of one pass is not inherited). K_fo
 is required: when it is not identified, or when the deflection spans less than
 ``MIN_DEFLECTION_COUNTS`` link-encoder counts, :class:`IdentificationError` is raised. The
 kinematic error is fitted only over at least ``MIN_WAVE_GENERATOR_TURNS`` revolutions.
@@ -551,11 +553,18 @@ def identify_drive(rec: ModuleRecording | Sequence[ModuleRecording], module: Mod
                 f"the wave generator turned {turns:.2g} revolutions (need "
                 f"{MIN_WAVE_GENERATOR_TURNS:g})")
         harmonics = ()
-    for _ in range(len(x0) + 1):
+    start = dict(x0)
+    for npass in range(len(x0) + 1):
         names = list(x0)
         model = _Model(sig, module, names, held, harmonics)
         values, errors, s = _solve(model, x0, _scales(module, names))
-        weak = _weak_parameters(values, errors, opts)
+        if npass:
+            # also from the first guesses: the last fit may have left the remaining
+            # parameters in a worse minimum (the lower residual wins)
+            again = _solve(model, {n: start[n] for n in names}, _scales(module, names))
+            if again[2] < s:
+                values, errors, s = again
+        weak = _weak_parameters(values, errors, opts, _at_bound(values, module))
         if not weak:
             break
         for name in weak:
@@ -587,9 +596,32 @@ def identify_drive(rec: ModuleRecording | Sequence[ModuleRecording], module: Mod
                     torque_rms=float(np.sqrt(np.mean(tau ** 2))), samples=int(tau.size))
 
 
+def _at_bound(values: Mapping[str, float], module: ModuleParams) -> set[str]:
+    """The parameters a fit left on (within 10⁻⁶ of their search scale of) a bound."""
+    names = [n for n in values if n in _BOUNDS]
+    out: set[str] = set()
+    for n, scale in zip(names, _scales(module, names), strict=True):
+        lo, hi = _BOUNDS[n]
+        if values[n] - lo <= 1e-6 * scale or hi - values[n] <= 1e-6 * scale:
+            out.add(n)
+    return out
+
+
 def _weak_parameters(values: dict[str, float], errors: dict[str, float],
-                     opts: IdentificationOptions) -> list[str]:
-    weak: list[str] = []
+                     opts: IdentificationOptions, at_bound: set[str] | None = None
+                     ) -> list[str]:
+    """The parameters to take out next, the least identified first.
+
+    A parameter the fit left on a bound (a viscous friction of 0, say) goes first: the data
+    pushed it past what is physical, so its standard error says nothing, and while it is
+    free the others can settle in a worse minimum (measured on config a's joint2: with the
+    rotor's viscous friction at 0, the hysteresis element went to 2·10⁴ N·m and was
+    dropped, residual 0.35 N·m; without it, 1.04 N·m, residual 0.11 N·m).
+    """
+    bound = at_bound or set()
+    weak: list[str] = [n for n in values if n in bound]
+    if weak:
+        return weak[:1]
     for name, v in values.items():
         if name.startswith("ke_"):
             continue
