@@ -130,8 +130,12 @@ def test_a_child_that_dies_ends_the_run_with_one_line(tmp_path: Path) -> None:
     # a gains file that does not parse: every joint module exits 2 at configure
     bad = tmp_path / "bad_gains.yaml"
     bad.write_text("not: [a, gains, file\n")
-    with pytest.raises(RunError, match=r"exited with status 2 while starting"):
+    with pytest.raises(RunError, match=r"exited with status 2 while starting") as info:
         run_graph(RunOptions(config=cfg, duration=1.0, gains_file=bad, free_space=True,
                              progress=False, log_dir=tmp_path / "logs", startup_timeout=30.0))
-    log = (tmp_path / "logs" / "joint1.log").read_text()
+    # the first module to exit is named (either may be first; the run ends the other, which
+    # may not have written its line yet) and its log holds the one line
+    first = str(info.value).split(" ", 1)[0]
+    assert first in cfg.joint_names, str(info.value)
+    log = (tmp_path / "logs" / f"{first}.log").read_text()
     assert "hdforce-joint-module:" in log

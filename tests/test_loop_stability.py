@@ -360,10 +360,17 @@ def test_unstable_configuration_diverges_and_a_stable_one_does_not(
     assert float(np.max(d_ok[-50:])) < float(np.max(d_ok[:50]))   # settles
 
 
-def _transmission_mode(r: ls.ModuleStability) -> ls.Mode:
-    ld = r.points[0].least_damped
-    assert ld is not None
-    return ld
+def _transmission_mode(cfg: Config, g: Gains, source: ls.Source) -> ls.Mode:
+    """The transmission mode of joint1's free-link loop at T0: the least damped oscillatory
+    mode above 50 Hz. Not the loop's least damped mode: with the model-based link observer a
+    28 Hz mode has about the same damping (ζ 0.4545 against the transmission mode's 0.4562 on
+    one host), and which of the two is the least damped flipped between hosts."""
+    P, L, _, steps = ls.linearize(cfg, "joint1", g, T0, source=source)
+    visible, _ = ls.modes(P, L, steps)
+    fast = [m for m in (ls.Mode.of(z, P.dt) for z in visible)
+            if m.z.imag > 0.0 and m.frequency_hz > 50.0]
+    assert fast, source
+    return min(fast, key=lambda m: m.damping)
 
 
 def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
@@ -387,11 +394,13 @@ def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
     res = ls.analyze_module(cfg, "joint1", g, times=[T0], margins=False)
     assert ("plant_micro", "free") in res and ("nominal_micro", "free") not in res
     assert res[("plant_micro", "free")].stable
-    shipped = _transmission_mode(res[("plant_micro", "free")])
+    shipped = _transmission_mode(cfg, g, "plant_micro")
     assert shipped.frequency_hz > 60.0 and shipped.damping > 0.25
     old = ls.analyze_module(lightly_damped_a[0], "joint1", lightly_damped_a[1], times=[T0],
                             margins=False, variants=[("plant", "free"), ("plant_micro", "free")])
-    spring, stiff = (_transmission_mode(old[v]) for v in old)
+    assert all(r.stable for r in old.values())
+    spring, stiff = (_transmission_mode(*lightly_damped_a, source)
+                     for source in ("plant", "plant_micro"))
     assert stiff.frequency_hz > 1.2 * spring.frequency_hz      # the mode moves up ...
     assert stiff.damping < 0.1 < spring.damping                # ... and loses its damping
     # A calibrated module's own element (nominal.<joint>.harmonic_drive.hysteresis).
