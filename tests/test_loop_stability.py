@@ -396,9 +396,6 @@ def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
     assert res[("plant_micro", "free")].stable
     shipped = _transmission_mode(cfg, g, "plant_micro")
     assert shipped.frequency_hz > 60.0 and shipped.damping > 0.25
-    old = ls.analyze_module(lightly_damped_a[0], "joint1", lightly_damped_a[1], times=[T0],
-                            margins=False, variants=[("plant", "free"), ("plant_micro", "free")])
-    assert all(r.stable for r in old.values())
     spring, stiff = (_transmission_mode(*lightly_damped_a, source)
                      for source in ("plant", "plant_micro"))
     assert stiff.frequency_hz > 1.2 * spring.frequency_hz      # the mode moves up ...

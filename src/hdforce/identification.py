@@ -614,10 +614,8 @@ def _weak_parameters(values: dict[str, float], errors: dict[str, float],
 
     A parameter the fit left on a bound (a viscous friction of 0, say) goes first: the data
     pushed it past what is physical, so its standard error says nothing, and while it is
-    free the others can settle in a worse minimum (measured on config a's joint2: with the
-    rotor's viscous friction free and at 0, the hysteresis element went to 2·10⁴ N·m and was
-    dropped, residual 0.35 N·m; with the friction held and refitted from the first guesses,
-    1.04 N·m, residual 0.11 N·m).
+    free the others can settle in a worse minimum (docs/calibration.md, "When the data
+    cannot tell", has the case that showed it).
     """
     bound = at_bound or set()
     weak: list[str] = [n for n in values if n in bound]
