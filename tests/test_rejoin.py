@@ -2,9 +2,12 @@
 
 Tier 1: :meth:`JointModuleLaw.resync` starts bumpless (the command is the holding torque τ̂/N
 and the next step continues from there). Tier 2: the bridge's ``/<joint>/enable`` logic refuses
-a module that is not answering and releases one that is. Tier 3: a lockstep run of the ideal
-configuration a (one process per node) where joint2's module is SIGKILLed, braked by the
-bridge, restarted with ``--rejoin`` (same link key file) and enabled: the first command
+a module that is not answering and releases one that is; in lockstep a refused request holds
+the simulation until the module answers (or ``enable_hold`` runs out). Tier 3: a lockstep run
+of the ideal configuration a (one process per node) where joint2's module is SIGKILLed, braked
+by the bridge, restarted with ``--rejoin`` (same link key file) and enabled, the lockstep held
+at the enable until the restarted process answers: the release lands at the schedule's
+simulation time, whatever the host's speed; the first command
 applied after the release is the holding torque, and the force error returns to the clean
 run's band (the middleware-free closed loop, bit-identical to a lockstep graph run) and stays
 there; the transient is printed.
@@ -23,9 +26,10 @@ from hdforce.config import Config, load_config
 
 DURATION = 5.5
 #: Simulation seconds the force error may take, after the release, to return into the clean
-#: run's band. The release itself lands when the restarted process answers, i.e. after a wall
-#: time during which the lockstep runs on with the braked module: measured 1.33-2.23 s. The
-#: run is long enough to see this budget after the latest of those.
+#: run's band. The bridge holds the lockstep at the enable request until the restarted module
+#: answers, so the release lands at ENABLE (up to the runner's view of /clock) whatever the
+#: host; before that hold it landed when the process came up, 1.33-2.69 s, into a transient
+#: that grew with the wait (9 N of force error at 1.46 s, 171 N at 2.69 s, recovered in 2.62 s).
 RECOVERY = 2.5
 KILL, RESTART, ENABLE = 0.6, 0.8, 1.2
 
@@ -72,7 +76,7 @@ def test_enable_is_refused_while_the_module_is_not_answering(ros_context: Any,
     from hdforce_sim.bridge_node import SimBridgeNode
 
     cfg = short_config(tmp_path)
-    bridge = SimBridgeNode(cfg, context=ros_context, duration=1.0)
+    bridge = SimBridgeNode(cfg, context=ros_context, duration=1.0, enable_hold=0.0)
     try:
         ok, why = bridge.rejoin.enable(1)
         assert ok and "not braked" in why
@@ -90,6 +94,50 @@ def test_enable_is_refused_while_the_module_is_not_answering(ros_context: Any,
         assert bridge.got[1] and bridge.cmd[1] == 0.25     # its answer to the current sample
         assert bridge.counters["enabled"] == 1
         assert bridge.faults[0]["released_t"] == 0.0
+        assert not bridge.rejoin.holding        # enable_hold 0: a refusal never holds
+    finally:
+        bridge.destroy_node()
+
+
+def test_enable_in_lockstep_holds_the_simulation_until_the_module_answers(
+        ros_context: Any, tmp_path: Path) -> None:
+    from hdforce_sim.bridge_node import SimBridgeNode
+
+    cfg = short_config(tmp_path)
+    bridge = SimBridgeNode(cfg, context=ros_context, duration=1.0, enable_hold=0.5)
+    try:
+        bridge._start()
+        bridge._engage_safe_state(1, "test")
+        k = bridge.k
+        ok, why = bridge.rejoin.enable(1)
+        assert not ok and "no valid command" in why and "the lockstep holds at t = 0.000 s" \
+            in why, why
+        # joint1 answers: without the hold that would step the physics; held, it does not
+        bridge._lockstep_command(0, bridge.stamp_ns, 0.1)
+        assert bridge.k == k and bridge.got[0] and not bridge._all_answered()
+        # an answer to another sample releases nothing
+        bridge.rejoin.braked_command(1, bridge.stamp_ns - bridge.period_ns, 0.2)
+        assert bridge.braked[1] and bridge.k == k
+        # its answer to the held sample releases it there, and the lockstep steps on with it
+        bridge.rejoin.braked_command(1, bridge.stamp_ns, 0.25)
+        assert not bridge.braked[1] and not bridge.rejoin.holding and bridge.k == k + 1
+        assert bridge.faults[0]["released_t"] == 0.0
+        ok, why = bridge.rejoin.enable(1)       # the runner's next request gets the release
+        assert ok and "joint2 enabled at t = 0.000 s (the lockstep held" in why, why
+        ok, why = bridge.rejoin.enable(1)
+        assert ok and "not braked" in why, why
+        # a module that never answers (joint1): the hold ends after enable_hold, and the run
+        # steps on with it braked
+        bridge._engage_safe_state(0, "test")
+        k = bridge.k
+        ok, _ = bridge.rejoin.enable(0)
+        bridge._lockstep_command(1, bridge.stamp_ns, 0.1)
+        assert not ok and bridge.rejoin.holding and bridge.k == k
+        import time
+
+        time.sleep(0.6)
+        bridge._lockstep_tick()
+        assert not bridge.rejoin.holding and bridge.braked[0] and bridge.k == k + 1
     finally:
         bridge.destroy_node()
 
@@ -126,7 +174,7 @@ def test_kill_brake_rejoin_enable_recovers(tmp_path: Path,
     assert "brake engaged" in fault["response"] and "restarted with --rejoin" in \
         fault["response"] and "joint2 enabled at t" in fault["response"]
     t_en = rj["enabled_t"]
-    assert ENABLE <= t_en < DURATION - 1.0, rj
+    assert ENABLE <= t_en < ENABLE + 0.1, rj     # held: where it rejoins is the schedule's
     t = result.record.time
     _, fd = reference_series(cfg, t)
     ef = result.record.constraint_force - fd

@@ -40,7 +40,11 @@ whose held command answers a sample older than ``max_command_age`` (simulation s
 20 ms): a controller acting on stale samples destabilizes the drive, so stale commands are a
 fault too; logged and counted (``timeouts``, the joint listed in ``safe_state``). A later
 command releases nothing (``ignored_braked``): only ``/<joint>/enable`` does, while the module
-answers again (:mod:`hdforce_sim.rejoin`; latched brake state on ``/<joint>/brake``).
+answers again (:mod:`hdforce_sim.rejoin`; latched brake state on ``/<joint>/brake``). In
+lockstep an enable request for a module that is not answering yet holds the simulation at the
+current sample (at most ``enable_hold`` wall seconds) and releases the module at its first
+answer, so that where a restarted module rejoins does not depend on how long its process took
+to start.
 
 Bad input
 ---------
@@ -56,13 +60,13 @@ newer than the latest sample (``future``). Accepted efforts saturate at the modu
 
 Parameters
 ----------
-``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``
-and ``startup_timeout`` (wall s), ``publish_ground_truth``, ``config`` (path, when no Config is
-given), ``link_key_file`` (empty: no authentication), ``physics_dt``, ``control_period`` (s; 0 =
-from the configuration), ``warmup_cycles`` (real time: samples stepped in lockstep before the
-wall clock starts). Every accepted command's latency (its arrival minus its sample's
-publication, wall clock) is summarized in ``/sim/status`` (``latency_p50_us``, ``_p99_us``,
-``_max_us``, ``latency_histogram``).
+``mode`` (lockstep|realtime), ``duration`` (simulation s, 0 = forever), ``command_timeout``,
+``startup_timeout`` and ``enable_hold`` (wall s), ``publish_ground_truth``, ``config`` (path,
+when no Config is given), ``link_key_file`` (empty: no authentication), ``physics_dt``,
+``control_period`` (s; 0 = from the configuration), ``warmup_cycles`` (real time: samples
+stepped in lockstep before the wall clock starts). Every accepted command's latency (its
+arrival minus its sample's publication, wall clock) is summarized in ``/sim/status``
+(``latency_p50_us``, ``_p99_us``, ``_max_us``, ``latency_histogram``).
 """
 
 from __future__ import annotations
@@ -235,6 +239,10 @@ class SimBridgeNode(Node):
         self.startup_timeout: float = self._declare(
             "startup_timeout", max(5.0, config.simulation.command_timeout),
             "wall seconds to wait for the first command of every module", D, 1e-6)
+        self.enable_hold: float = self._declare(
+            "enable_hold", 30.0, "lockstep: wall seconds the simulation holds at the sample of "
+            "an enable request for a braked module that is not answering yet, releasing it at "
+            "its first answer (0: refuse and step on, as in real time)", D, 0.0)
         self.publish_ground_truth: bool = self._declare(
             "publish_ground_truth", True, "publish /sim/* ground truth", B)
         warmup = self._declare_int(
@@ -598,7 +606,8 @@ class SimBridgeNode(Node):
             self._advance_lockstep()
 
     def _all_answered(self) -> bool:
-        return all(g or b for g, b in zip(self.got, self.braked, strict=True))
+        return not self.rejoin.holding and \
+            all(g or b for g, b in zip(self.got, self.braked, strict=True))
 
     def _advance_lockstep(self) -> None:
         tau = np.array([0.0 if b else c for c, b in zip(self.cmd, self.braked, strict=True)])
@@ -672,13 +681,16 @@ class SimBridgeNode(Node):
                                           f"after {self.startup_timeout:g} s")
             self._start()
             return
-        if all(self.braked):
+        now = time.monotonic()
+        if self.rejoin.check_holds(now) and self._all_answered():
+            self._advance_lockstep()
+            return
+        if all(self.braked) and not self.rejoin.holding:
             for _ in range(MAX_FREE_STEPS):
                 if self.finished:
                     return
                 self._advance_lockstep()
             return
-        now = time.monotonic()
         timeout = self.startup_timeout if self.k == 0 else self.command_timeout
         if now - self.wait_start > timeout:
             for i in range(self.n):

@@ -8,6 +8,14 @@ latest command answers a sample more than :data:`MAX_LAG` control periods old. G
 brake is released at the current sample: in lockstep the module's command for that sample,
 when it already came, is applied, else the bridge waits for it.
 
+Lockstep hold: in lockstep (and the real-time warm-up) a refused request also holds the
+simulation at the current sample r - it republishes r and does not step - until the module
+answers r, and releases it there, or until ``enable_hold`` wall seconds have passed (then it
+stays braked and the run steps on). A module restarted with ``--rejoin`` takes wall seconds to
+come up while the others keep the lockstep going; without the hold, where it rejoins, and so
+the transient it rejoins into, would depend on the host's speed. The refusal says that the
+simulation holds; a later request, after the release, is answered with the release.
+
 The bridge publishes each module's brake state on ``/<joint>/brake`` (latched; released at
 t = 0 at the start, engaged at a brake, released at an enable), so that a module holds its
 holding torque, without winding up its integrators, while its commands are ignored
@@ -44,6 +52,10 @@ class RejoinControl:
         self.answer_wall = [-1.0] * n     # wall time of a braked module's latest command
         self.answer_ns = [-1] * n         # and the stamp it answers
         self.answer_value = [0.0] * n
+        #: Lockstep hold: module index -> wall time (monotonic s) the hold began.
+        self.holding: dict[int, float] = {}
+        #: Module index -> the release message of a hold, for the next enable request.
+        self.held_release: dict[int, str] = {}
         self.pubs = [bridge.create_publisher(JointState, common.brake_topic(j),
                                              common.LATCHED_QOS,
                                              event_callbacks=common.QUIET_PUBLISHER)
@@ -69,6 +81,28 @@ class RejoinControl:
         self.answer_wall[i] = time.monotonic()
         self.answer_ns[i] = ns
         self.answer_value[i] = value
+        b = self.bridge
+        if i in self.holding and ns == b.stamp_ns:
+            held = self.answer_wall[i] - self.holding.pop(i)
+            self.held_release[i] = (f"{self._release(i)} (the lockstep held {held:.1f} s "
+                                    f"wall for its answer)")
+            if b._all_answered():
+                b._advance_lockstep()
+
+    def check_holds(self, now: float) -> bool:
+        """End the holds older than ``enable_hold`` wall seconds (``now``: monotonic s);
+        True when one ended."""
+        b = self.bridge
+        ended = False
+        for i, start in list(self.holding.items()):
+            if now - start > b.enable_hold:
+                del self.holding[i]
+                ended = True
+                b.get_logger().error(
+                    f"{b.names[i]}: no answer to the sample at t = "
+                    f"{common.ns_to_seconds(b.stamp_ns):.3f} s within the enable hold of "
+                    f"{b.enable_hold:g} s: still braked; the lockstep steps on")
+        return ended
 
     def refusal(self, i: int) -> str:
         """Why module ``i`` cannot be enabled now ('' when it can)."""
@@ -91,10 +125,29 @@ class RejoinControl:
         if b.finished:
             return False, f"{joint}: the run is finished"
         if not b.braked[i]:
+            if i in self.held_release:
+                return True, self.held_release.pop(i)
             return True, f"{joint} is not braked: nothing to release"
         why = self.refusal(i)
-        if why:
-            return False, f"{joint} is not answering: {why}; still braked"
+        if not why:
+            return True, self._release(i)
+        why = f"{joint} is not answering: {why}; still braked"
+        lockstep = b.realtime is None or b.realtime.warming
+        if not lockstep or b.enable_hold <= 0:
+            return False, why
+        if i not in self.holding:
+            self.holding[i] = time.monotonic()
+            b.get_logger().warning(
+                f"{joint}: enable requested while not answering: the lockstep holds at t = "
+                f"{common.ns_to_seconds(b.stamp_ns):.3f} s until it answers (at most "
+                f"{b.enable_hold:g} s)")
+        return False, (f"{why}; the lockstep holds at t = "
+                       f"{common.ns_to_seconds(b.stamp_ns):.3f} s until it answers")
+
+    def _release(self, i: int) -> str:
+        """Release module ``i``'s brake at the current sample; the enable message."""
+        b = self.bridge
+        joint = b.names[i]
         b.braked[i] = False
         b.physics.set_brake(i, False)
         b.safe_state.remove(joint)
@@ -114,7 +167,7 @@ class RejoinControl:
                 break
         self.publish(i)
         b.get_logger().warning(f"{joint}: enabled at t = {t:.3f} s: brake released")
-        return True, f"{joint} enabled at t = {t:.3f} s"
+        return f"{joint} enabled at t = {t:.3f} s"
 
     def _enable_callback(self, i: int) -> Any:
         def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:

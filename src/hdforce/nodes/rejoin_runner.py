@@ -3,7 +3,10 @@
 :class:`Rejoiner` restarts a killed joint module with ``--rejoin`` at a simulation time, then
 calls the bridge's ``/<joint>/enable`` (std_srvs/Trigger) from a later simulation time on,
 every 0.25 wall seconds, until it is granted; refusals (the module is not answering yet) are
-counted and the last reason kept. What happened is noted on the joint's fault.
+counted and the last reason kept. In lockstep the bridge holds the simulation at the first
+refused request until the module answers (:mod:`hdforce_sim.rejoin`), so the release lands at
+the scheduled simulation time however long the restart took in wall time. What happened is
+noted on the joint's fault.
 """
 
 from __future__ import annotations
