@@ -135,3 +135,36 @@ def test_check_refuses_other_joints_or_stale_fingerprint() -> None:
         b.check(NAMES, "other")
     with pytest.raises(BaselineError, match="no joint 'joint3'"):
         b.index("joint3")
+
+
+def test_low_passed_removes_the_fast_content_and_keeps_the_motion_to_the_ends() -> None:
+    """A free-space torque at the task's 0.16 Hz plus a 5.7 Hz ripple (a kinematic error's)
+    and noise: through 1.5 Hz the ripple is gone and the motion kept, up to the ends (odd
+    extension about a fitted end value); only the joints asked for are filtered; 0 Hz returns
+    the baseline itself; a cutoff at or above Nyquist is an error."""
+    t = np.arange(0.0, 20.0 + 5e-4, 1e-3)
+    slow = 3.0 + 5.0 * np.sin(1.0 * t) + 0.4 * t
+    ripple = 0.5 * np.sin(2 * np.pi * 5.73 * t)
+    noise = np.random.default_rng(0).normal(0.0, 0.05, t.size)
+    b = FreeSpaceBaseline.from_samples(t, np.column_stack([slow + ripple + noise, slow]),
+                                       ("j1", "j2"), "fp")
+    f = b.low_passed(1.5)
+    assert f.names == b.names and f.fingerprint == "fp" and np.array_equal(f.time, b.time)
+    err = f.torque[:, 0] - slow
+    print(f"low-passed: error rms {np.sqrt(np.mean(err ** 2)):.4f} N·m, max "
+          f"{np.abs(err).max():.4f} N·m, at the ends {err[0]:.4f} / {err[-1]:.4f} N·m "
+          f"(ripple 0.5 N·m, noise 0.05 N·m)")
+    inner = (t >= t[0] + 1 / 1.5) & (t <= t[-1] - 1 / 1.5)
+    assert np.abs(err[inner]).max() < 0.01
+    # at the ends the extension's anchor is a parabola's fit over 1/1.5 s of the noisy
+    # samples: within 30 % of the ripple's amplitude
+    assert np.abs(err).max() < 0.15
+    assert np.abs(f.torque[:, 1] - slow).max() < 0.02      # a smooth column stays, ends too
+    only = b.low_passed(1.5, ["j2"])                        # the other column untouched
+    assert np.array_equal(only.torque[:, 0], b.torque[:, 0])
+    assert np.array_equal(only.torque[:, 1], f.torque[:, 1])
+    assert b.low_passed(0.0) is b and b.low_passed(1.5, []) is b
+    with pytest.raises(BaselineError, match="cutoff 600 Hz"):
+        b.low_passed(600.0)
+    with pytest.raises(BaselineError, match="too few"):
+        FreeSpaceBaseline.from_samples([0.0, 1.0], [[0.0], [1.0]], ("j",), "x").low_passed(0.1)

@@ -28,7 +28,7 @@ from hdforce.config import (
     KinematicHarmonic,
     load_config,
 )
-from hdforce.estimator import TorqueEstimator
+from hdforce.estimator import HysteresisInput, TorqueEstimator
 from hdforce.identification import (
     IdentificationError,
     IdentificationOptions,
@@ -216,13 +216,31 @@ def test_estimator_subtracts_the_calibrated_kinematic_error() -> None:
                                                                    abs=1e-9)
 
 
-def test_estimator_hysteresis_equals_the_offline_recursion() -> None:
-    """The online element (causal filter + exact Dahl step) is the identification's."""
+def _alpha_beta_reference(y: np.ndarray, bandwidth_hz: float, damping: float,
+                          period: float) -> np.ndarray:
+    """The alpha-beta tracker's angle as a linear system (scipy.signal.dlsim), started on
+    y[0] at rest: the independent reference of HysteresisInput's link tracker."""
+    from scipy.signal import dlsim
+
+    from hdforce.velocity_observer import observer_gains
+
+    l1, l2 = observer_gains(bandwidth_hz, damping, period)
+    # s_k = F s_(k-1) + G y_k with s = (angle, velocity); the output is s_k's angle
+    F = np.array([[1.0 - l1, period * (1.0 - l1)], [-l2 / period, 1.0 - l2]])
+    G = np.array([[l1], [l2 / period]])
+    _, out, _ = dlsim((F, G, F[:1], G[:1], period), y[1:], x0=np.array([y[0], 0.0]))
+    return np.concatenate([[y[0]], out[:, 0]])
+
+
+@pytest.mark.parametrize("kind", ["link_tracker", "deflection_lowpass"])
+def test_estimator_hysteresis_equals_the_offline_recursion(kind: str) -> None:
+    """The online element (its input filter + exact Dahl step) is the offline recursion on
+    an independently computed input."""
     cfg = load_config(CONFIG_A)
     mod = cfg.nominal.module("joint1")
     hys = HysteresisParams(torque=0.6, stiffness=3e4)
     cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, hysteresis=hys))
-    params = EstimatorParams()
+    params = EstimatorParams(hysteresis_input=kind)
     period = 1e-3
     est = TorqueEstimator(cal, params, period)
     spring = TorqueEstimator(mod, params)
@@ -234,11 +252,46 @@ def test_estimator_hysteresis_equals_the_offline_recursion() -> None:
     q = theta / mod.gear_ratio - delta
     got = np.array([est.estimate(a, b).tau - spring.estimate(a, b).tau
                     for a, b in zip(theta, q, strict=True)])
-    ref = dahl_response(causal_lowpass(theta / mod.gear_ratio - q,
-                                       params.hysteresis_filter_hz, period), 0.6, 3e4)
+    if kind == "link_tracker":
+        x = theta / mod.gear_ratio - _alpha_beta_reference(
+            q, params.hysteresis_tracker_hz, params.hysteresis_tracker_damping, period)
+    else:
+        x = causal_lowpass(theta / mod.gear_ratio - q, params.hysteresis_filter_hz, period)
+    ref = dahl_response(x, 0.6, 3e4)
     assert np.max(np.abs(got - ref)) < 1e-9
+    # the batch form the identification runs is the same recursion
+    series = HysteresisInput(params, mod.gear_ratio, period).series(theta, q)
+    assert np.max(np.abs(series - x)) < 1e-12
     with pytest.raises(ValueError, match="period"):
         TorqueEstimator(cal, params)
+
+
+def test_the_link_tracker_input_carries_the_motor_side_vibration_of_a_slow_link() -> None:
+    """A link moving slowly (0.1 rad/s, as a link held by the surface) read by a 20-bit
+    encoder with 2 µrad noise, and a drive vibrating at 100 Hz with 5 µrad on the motor side:
+    the tracker's input follows the true deflection within the link encoder's filtered noise,
+    while the 50 Hz low-pass of the measured deflection cuts the vibration and keeps part of
+    the noise."""
+    cfg = load_config(CONFIG_A)
+    mod = cfg.nominal.module("joint1")
+    N = mod.gear_ratio
+    period = 1e-3
+    t = np.arange(4000) * period
+    q_true = 0.1 * t
+    delta = 1e-4 + 5e-6 * np.sin(2 * math.pi * 100.0 * t)
+    count = 2 * math.pi / 2**20
+    q = np.round((q_true + np.random.default_rng(5).normal(0, 2e-6, t.size)) / count) * count
+    theta = N * (q_true + delta)
+    late = slice(500, None)
+    trk = HysteresisInput(EstimatorParams(), N, period).series(theta, q)
+    lp = HysteresisInput(EstimatorParams(hysteresis_input="deflection_lowpass"), N,
+                         period).series(theta, q)
+    e_trk = float(np.sqrt(np.mean((trk - delta)[late] ** 2)))
+    e_lp = float(np.sqrt(np.mean((lp - delta)[late] ** 2)))
+    e_raw = float(np.sqrt(np.mean((theta / N - q - delta)[late] ** 2)))
+    print(f"input error rms: tracker {e_trk * 1e6:.2f} µrad, low-pass {e_lp * 1e6:.2f} µrad, "
+          f"raw {e_raw * 1e6:.2f} µrad")
+    assert e_trk < 0.5 * e_lp and e_trk < 0.5 * e_raw
 
 
 def test_calibration_errors_name_the_file_and_key(tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import bisect
 import math
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,17 @@ class BaselineError(HdforceError):
         self.source = source
         self.problem = problem
         super().__init__(f"{source}: free-space baseline: {problem}")
+
+
+def _reflect(edge: FloatArray, inner: FloatArray) -> FloatArray:
+    """The odd reflection of ``inner`` (m, n; the samples next to an edge, in time order)
+    about the value at the edge of a parabola fitted to ``edge`` (k, n; the last row at the
+    edge)."""
+    k = edge.shape[0]
+    x = np.arange(k, dtype=np.float64) - (k - 1)
+    at_edge = np.polyfit(x, edge, 2 if k > 3 else 1)[-1]     # the fit's value at x = 0
+    out: FloatArray = 2.0 * at_edge - inner
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +149,47 @@ class FreeSpaceBaseline:
         return cls(time=np.asarray(times, dtype=np.float64),
                    torque=np.asarray(torques, dtype=np.float64),
                    names=tuple(names), fingerprint=fingerprint)
+
+    def low_passed(self, cutoff_hz: float,
+                   joints: Sequence[str] | None = None) -> FreeSpaceBaseline:
+        """The baseline with the columns of ``joints`` (default: all) through a zero-phase
+        low-pass at ``cutoff_hz`` (Hz); 0 or no joint = unchanged.
+
+        A second-order Butterworth run forwards and backwards (4th order, no phase lag), on
+        the samples resampled to their mean spacing. The ends are extended over
+        ``3 / cutoff_hz`` seconds by an odd reflection about the value that a parabola fitted
+        to the last ``1 / cutoff_hz`` seconds takes at the end, so that the trend holds
+        there without anchoring on one noisy sample (the baseline is read up to the end of the
+        run it was recorded for). What it removes
+        is what does not repeat in the constrained run of the same motion: the drive's
+        vibration, the encoders' noise and the kinematic error's ripple, which follows the
+        wave-generator angle, not the time (the constrained run's deflection moves that angle
+        by tenths of a radian). Needs at least 3 samples and a cutoff under Nyquist.
+        """
+        cols = list(range(self.n)) if joints is None else [self.index(j) for j in joints]
+        if cutoff_hz == 0.0 or not cols:
+            return self
+        from scipy.signal import butter, sosfiltfilt
+
+        t = self.time
+        if t.size < 3:
+            raise BaselineError("<memory>", f"{t.size} sample(s) are too few to filter")
+        dt = float(t[-1] - t[0]) / (t.size - 1)
+        if not 0.0 < cutoff_hz < 0.5 / dt:
+            raise BaselineError("<memory>", f"filter cutoff {cutoff_hz:g} Hz is not in "
+                                            f"(0, {0.5 / dt:g}) Hz")
+        grid = t[0] + dt * np.arange(t.size)
+        even = np.column_stack([np.interp(grid, t, self.torque[:, j]) for j in range(self.n)])
+        sos = butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
+        pad = min(t.size - 1, math.ceil(3.0 / (cutoff_hz * dt)))
+        fit = max(2, min(t.size, math.ceil(1.0 / (cutoff_hz * dt))))
+        ext = np.concatenate([_reflect(even[:fit][::-1], even[1:pad + 1][::-1]),
+                              even, _reflect(even[-fit:], even[-pad - 1:-1][::-1])])
+        smooth = sosfiltfilt(sos, ext, axis=0, padtype=None)[pad:pad + t.size]
+        back = np.array(self.torque)
+        for j in cols:
+            back[:, j] = np.interp(t, grid, smooth[:, j])
+        return FreeSpaceBaseline.from_samples(t, back, self.names, self.fingerprint)
 
     def save(self, path: str | Path) -> None:
         """Write the baseline to ``path`` (``.npz``; the suffix is appended if missing).

@@ -35,11 +35,13 @@ knows its unit's kinematic error and hysteresis (``nominal.<joint>.harmonic_driv
     delta = theta_m / N + ke(theta_m) - q,   ke(θ) = Σ a_h sin(h θ + p_h)      (rad, link side)
     tau   = tau_spring(delta) + z
 
-where ``z`` is the Dahl element ``ż = σ (δ̇_f - |δ̇_f| z / τ_h)`` driven by the deflection
-``delta_f + ke`` with ``delta_f`` the measured ``theta_m / N - q`` through a causal first-order
-low-pass at ``EstimatorParams.hysteresis_filter_hz`` (each noisy encoder step would otherwise
-be a reversal of the element), integrated exactly per sample
-(:func:`hdforce.identification.dahl_response` is the same recursion, vectorized).
+where ``z`` is the Dahl element ``ż = σ (ẋ - |ẋ| z / τ_h)`` driven by ``x = delta_h + ke``,
+integrated exactly per sample (:func:`hdforce.identification.dahl_response` is the same
+recursion, vectorized). ``delta_h`` is :class:`HysteresisInput` (``EstimatorParams.
+hysteresis_input``): by default ``theta_m / N - q̂`` with q̂ the link angle through a type-2
+tracking filter; else the measured deflection through a first-order low-pass. The raw measured
+deflection would not do: the element's loop is ``2 τ_h / σ`` wide (32 µrad for 0.8 N·m and
+5·10⁴ N·m/rad), a few counts of a 20-bit link encoder, so each noisy step would be a reversal.
 
 Saturation near tan's pole. The flexspline law's torque goes to infinity as the tan argument
 goes to ±π/2. The estimate is clipped where the argument reaches
@@ -63,9 +65,73 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import EstimatorParams, ModuleParams
 from hdforce.harmonic_drive import Compliance
+from hdforce.velocity_observer import VelocityObserver
+
+FloatArray = NDArray[np.float64]
+
+
+class HysteresisInput:
+    """What the Dahl element is driven by, one sample at a time (rad, link side, without ke).
+
+    ``link_tracker``: ``theta_m / N - q̂``, q̂ the link angle through an alpha-beta tracking
+    filter (:class:`~hdforce.velocity_observer.VelocityObserver`), so the motor encoder's
+    resolution (N times finer on the link side) carries the deflection's small motions and the
+    link encoder's noise is filtered without a lag at constant velocity.
+    ``deflection_lowpass``: ``theta_m / N - q`` through a causal first-order low-pass (exact
+    discretization). The first sample starts either filter on itself. The torque estimator and
+    the identification (:mod:`hdforce.identification`) both run this class.
+
+    Parameters
+    ----------
+    params : EstimatorParams
+    gear_ratio : float
+    period : float
+        Sample period (s).
+    """
+
+    def __init__(self, params: EstimatorParams, gear_ratio: float, period: float) -> None:
+        if not period > 0.0:
+            raise ValueError(f"the sample period must be > 0, got {period}")
+        self.kind = params.hysteresis_input
+        self.gear_ratio = float(gear_ratio)
+        self.period = float(period)
+        self._alpha = math.exp(-2.0 * math.pi * params.hysteresis_filter_hz * period)
+        self._tracker = VelocityObserver(params.hysteresis_tracker_hz,
+                                         params.hysteresis_tracker_damping)
+        self._y = math.nan
+
+    def reset(self) -> None:
+        """Forget the filter's state (the next sample starts it)."""
+        self._tracker.reset()
+        self._y = math.nan
+
+    def update(self, motor_angle: float, link_angle: float) -> float:
+        """The element's input (rad) at this sample of ``theta_m`` and ``q`` (rad)."""
+        if self.kind == "link_tracker":
+            self._tracker.update(link_angle, self.period)
+            return motor_angle / self.gear_ratio - self._tracker.angle
+        delta = motor_angle / self.gear_ratio - link_angle
+        if math.isnan(self._y):
+            self._y = delta
+        else:
+            self._y = self._alpha * self._y + (1.0 - self._alpha) * delta
+        return self._y
+
+    def series(self, motor_angle: FloatArray, link_angle: FloatArray) -> FloatArray:
+        """The input along recorded samples (from a fresh state; the state is left reset)."""
+        self.reset()
+        out = np.empty(len(motor_angle))
+        for k, (m, q) in enumerate(zip(motor_angle.tolist(), link_angle.tolist(),
+                                       strict=True)):
+            out[k] = self.update(m, q)
+        self.reset()
+        return out
 
 
 @dataclass(frozen=True)
@@ -148,13 +214,12 @@ class TorqueEstimator:
                          for h in hd.kinematic_error)
         self._hys_torque = float(hd.hysteresis.torque)
         self._hys_rate = 0.0
-        self._hys_alpha = 0.0
+        self._hys_input: HysteresisInput | None = None
         if self._hys_torque > 0.0:
             if period is None or not period > 0.0:
                 raise ValueError("a hysteresis element needs the sample period")
             self._hys_rate = float(hd.hysteresis.stiffness) / self._hys_torque
-            self._hys_alpha = math.exp(-2.0 * math.pi * params.hysteresis_filter_hz * period)
-        self._delta_f = math.nan
+            self._hys_input = HysteresisInput(params, module.gear_ratio, period)
         self._hys_in = math.nan
         self._z = 0.0
 
@@ -164,7 +229,8 @@ class TorqueEstimator:
         self._last_delta = 0.0
         self.invalid_count = 0
         self.saturated_count = 0
-        self._delta_f = math.nan
+        if self._hys_input is not None:
+            self._hys_input.reset()
         self._hys_in = math.nan
         self._z = 0.0
 
@@ -180,14 +246,10 @@ class TorqueEstimator:
             ke += amp * math.sin(order * motor_angle + phase)
         return ke
 
-    def _hysteresis(self, delta_meas: float, ke: float) -> float:
-        """One exact Dahl step on the filtered deflection; the element's torque (N·m)."""
-        if math.isnan(self._delta_f):
-            self._delta_f = delta_meas
-        else:
-            a = self._hys_alpha
-            self._delta_f = a * self._delta_f + (1.0 - a) * delta_meas
-        x = self._delta_f + ke
+    def _hysteresis(self, motor_angle: float, link_angle: float, ke: float) -> float:
+        """One exact Dahl step on :class:`HysteresisInput` + ke; the element's torque (N·m)."""
+        assert self._hys_input is not None
+        x = self._hys_input.update(motor_angle, link_angle) + ke
         if not math.isnan(self._hys_in):
             step = x - self._hys_in
             if step != 0.0:
@@ -243,10 +305,10 @@ class TorqueEstimator:
         if self._ke:
             ke = self.kinematic_error(motor_angle)
             if self._hys_torque > 0.0:
-                z = self._hysteresis(delta, ke)
+                z = self._hysteresis(motor_angle, link_angle, ke)
             delta += ke
         elif self._hys_torque > 0.0:
-            z = self._hysteresis(delta, 0.0)
+            z = self._hysteresis(motor_angle, link_angle, 0.0)
         if self.mode == "command":
             # eq. 14 corrected: tau_f = (1/C_f) tan(C_f K_fo (delta - dtheta_g(tau_g)/N))
             arg = self._CfKfo * (delta - self.compliance.wave_generator_torsion(

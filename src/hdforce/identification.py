@@ -49,16 +49,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.signal import savgol_filter
+from scipy.signal import butter, savgol_filter, sosfiltfilt
 
-from hdforce.config import ModuleParams
+from hdforce.config import EstimatorParams, ModuleParams
 from hdforce.errors import HdforceError
+from hdforce.estimator import HysteresisInput
 from hdforce.harmonic_drive import deflection_array
 
 FloatArray = NDArray[np.float64]
@@ -145,11 +146,19 @@ class IdentificationOptions:
     ke_significance : float
         A kinematic-error harmonic is identified when its amplitude exceeds this many
         standard errors.
-    hysteresis_filter_hz : float
-        Cutoff (Hz) of the causal first-order low-pass through which the hysteresis element
-        sees the measured deflection, the torque estimator's (the encoders' noise would
-        otherwise drive the Dahl state); the fit uses the same filter so that the identified
-        element is the one the estimator runs.
+    element_input : EstimatorParams
+        The torque estimator's settings that make the hysteresis element's input
+        (:class:`hdforce.estimator.HysteresisInput`). With ``deflection_lowpass`` the fit
+        drives the element with that same input, and identifies the effective element behind
+        the filter. With ``link_tracker``, whose input is meant to be the true deflection, the
+        fit drives it with the best estimate of the true deflection the recording gives:
+        ``θ_m/N - q`` with q through a zero-phase low-pass at ``element_fit_hz``
+        (non-causal: offline), and identifies the physical element. Fitted on the tracker's
+        own input instead, the free link's vibration (which a 20 Hz tracker leaves out) came
+        out as a soft element (1.2-1.7 N·m / 5·10³ N·m/rad against the plant's 0.8 / 5·10⁴;
+        docs/calibration.md).
+    element_fit_hz : float
+        The zero-phase low-pass's cutoff (Hz), ``link_tracker`` only.
     """
 
     window: int = 31
@@ -159,7 +168,8 @@ class IdentificationOptions:
     damping: bool = False
     relative_se_limit: float = 0.2
     ke_significance: float = 5.0
-    hysteresis_filter_hz: float = 50.0
+    element_input: EstimatorParams = field(default_factory=EstimatorParams)
+    element_fit_hz: float = 50.0
 
 
 @dataclass(frozen=True)
@@ -355,8 +365,13 @@ def _segment_signals(rec: ModuleRecording, module: ModuleParams, opts: Identific
     # smoothed like the angles (the fit compares smoothed signals: the model holds for the
     # drive's slow motion, not for the minor loops of its vibration)
     around = savgol_filter(np.concatenate([[tm[0]], 0.5 * (tm[:-1] + tm[1:])]), w, 3)
-    # the hysteresis element sees the deflection through the estimator's causal filter
-    d_h = causal_lowpass(dm, opts.hysteresis_filter_hz, T)
+    # the hysteresis element's input: the estimator's low-passed deflection, or the true
+    # deflection's best offline estimate for the link tracker (IdentificationOptions)
+    if opts.element_input.hysteresis_input == "link_tracker":
+        sos = butter(2, opts.element_fit_hz, fs=1.0 / T, output="sos")
+        d_h = th / N - sosfiltfilt(sos, rec.link_angle)
+    else:
+        d_h = HysteresisInput(opts.element_input, N, T).series(th, rec.link_angle)
     dm = savgol_filter(dm, w, 3)
     sel = slice(opts.trim, th.size - opts.trim)
     scale = N * module.friction.coulomb_velocity_scale

@@ -183,7 +183,7 @@ def plot_fit(rec: list[ModuleRecording], config: Config, fit: DriveFit, path: Pa
     import matplotlib.pyplot as plt
 
     c = fit_curves(rec, config.nominal.module(fit.joint), fit, IdentificationOptions(
-        hysteresis_filter_hz=config.controller.estimator.hysteresis_filter_hz))
+        element_input=config.controller.estimator))
     step = max(1, c.deflection.size // 20000)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     a1.plot(c.deflection[::step] * 1e3, c.torque_measured[::step], ",", alpha=0.4,
@@ -248,9 +248,8 @@ def identify(config: Config, out: Path, *, bag: Path | None = None,
                 f"{f['what']}; its samples from then on are not used")
     t0 = time.monotonic()
     recs = recordings_from_bag(bag, config)
-    # the hysteresis element is fitted through the filter the estimator will run it with
-    options = IdentificationOptions(
-        hysteresis_filter_hz=config.controller.estimator.hysteresis_filter_hz)
+    # the hysteresis element is fitted on the input the estimator will run it with
+    options = IdentificationOptions(element_input=config.controller.estimator)
     fits = []
     for j, segs in recs.items():
         samples = sum(r.time.size for r in segs)

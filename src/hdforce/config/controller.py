@@ -184,18 +184,43 @@ class EstimatorParams:
     saturation_fraction : float
         The estimate saturates (and flags it) where the tan argument of eq. 14 reaches this
         fraction of π/2.
+    hysteresis_input : {"link_tracker", "deflection_lowpass"}
+        What a calibrated hysteresis element (``nominal.<joint>.harmonic_drive.hysteresis``)
+        is driven by; the raw measured deflection would drive its state with the encoders'
+        noise (each noisy step is a reversal). ``link_tracker`` (default): ``θ_m/N - q̂``,
+        q̂ the link angle through a type-2 tracking filter (an alpha-beta observer at
+        ``hysteresis_tracker_hz`` / ``hysteresis_tracker_damping``): the motor encoder's fine
+        resolution, the link encoder's noise filtered, no lag on a link moving at constant
+        velocity. ``deflection_lowpass``: the measured deflection ``θ_m/N - q`` through a causal
+        first-order low-pass at ``hysteresis_filter_hz``, whose lag on a moving link is a
+        deflection bias. ``hdforce identify`` fits the element on the same input.
     hysteresis_filter_hz : float
-        Cutoff (Hz) of the causal first-order low-pass through which a calibrated hysteresis
-        element (``nominal.<joint>.harmonic_drive.hysteresis``) sees the measured deflection:
-        the encoders' noise would otherwise drive its state (each noisy step is a reversal).
-        ``hdforce identify`` fits the element through the same filter.
+        ``deflection_lowpass``: the low-pass's cutoff (Hz).
+    hysteresis_tracker_hz, hysteresis_tracker_damping : float
+        ``link_tracker``: the tracking filter's natural frequency (Hz) and damping ratio.
+    baseline_filter_hz : float
+        Cutoff (Hz) of the zero-phase low-pass applied, when the free-space baseline τ_free(t)
+        of eq. 15 is built, to the column of each joint whose estimator compensates a
+        kinematic error (``nominal.<joint>.harmonic_drive.kinematic_error``, i.e. a calibrated
+        drive; :meth:`hdforce.baseline.FreeSpaceBaseline.low_passed`); 0: none. Such a
+        baseline's fast content (the drive's vibration and the estimator's errors on it, the
+        true kinematic-error ripple, which follows the wave-generator angle and not the time)
+        does not repeat in the constrained run. A joint without a kinematic-error model keeps
+        its raw column: its estimate carries the kinematic error as phantom torque in both
+        runs, nearly in phase, and the raw baseline cancels part of it (config a on the data
+        sheet: 1.13 N rms raw, 1.40 N filtered at 1.5 Hz; docs/calibration.md).
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
 
     wave_generator_torque: Annotated[Literal["command", "consistent"], STR] = "consistent"
     saturation_fraction: Annotated[float, Gt(0), Lt(1), NUM] = 0.98
+    hysteresis_input: Annotated[Literal["link_tracker", "deflection_lowpass"], STR] = \
+        "link_tracker"
     hysteresis_filter_hz: Annotated[float, Gt(0), NUM] = 50.0
+    hysteresis_tracker_hz: Annotated[float, Gt(0), NUM] = 20.0
+    hysteresis_tracker_damping: Annotated[float, Gt(0), NUM] = 0.7
+    baseline_filter_hz: Annotated[float, Ge(0), NUM] = 1.5
 
 
 @dataclass(frozen=True)

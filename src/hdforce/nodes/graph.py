@@ -828,8 +828,8 @@ def _int(value: str | None) -> int:
 # Free-space baseline (eq. 15)
 
 _SIM_SOURCES = ("model.py", "passive.c", "passive.py", "physics.py")
-_LAW_SOURCES = ("control_law.py", "estimator.py", "rbf.py", "rbf_centers.py", "reference.py",
-                "lmi.py", "dynamics.py", "harmonic_drive.py", "kinematics.py",
+_LAW_SOURCES = ("control_law.py", "estimator.py", "baseline.py", "rbf.py", "rbf_centers.py",
+                "reference.py", "lmi.py", "dynamics.py", "harmonic_drive.py", "kinematics.py",
                 "config/controller.py")   # the controller's defaults (not in the raw YAML)
 
 
@@ -864,12 +864,18 @@ def baseline_key(config: Config, duration: float) -> str:
 
 
 def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpaceBaseline:
-    """τ_free per joint over time from a free-space run's telemetry (the modules' own τ̂)."""
+    """τ_free per joint over time from a free-space run's telemetry (the modules' own τ̂);
+    the joints whose estimator compensates a kinematic error (a calibrated drive) through the
+    zero-phase low-pass ``controller.estimator.baseline_filter_hz``
+    (:meth:`FreeSpaceBaseline.low_passed`; docs/calibration.md)."""
     ok = np.all(np.isfinite(record.tau_hat), axis=1)
     if not np.any(ok):
         raise RunError("the free-space run produced no torque estimates")
-    return FreeSpaceBaseline.from_samples(record.time[ok], record.tau_hat[ok],
-                                          list(config.joint_names), key)
+    raw = FreeSpaceBaseline.from_samples(record.time[ok], record.tau_hat[ok],
+                                         list(config.joint_names), key)
+    calibrated = [j for j in config.joint_names
+                  if config.nominal.module(j).harmonic_drive.kinematic_error]
+    return raw.low_passed(config.controller.estimator.baseline_filter_hz, calibrated)
 
 
 def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None = None,
