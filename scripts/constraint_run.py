@@ -19,13 +19,11 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
-from hdforce.baseline import FreeSpaceBaseline
 from hdforce.closed_loop import simulate
 from hdforce.config import load_config
 from hdforce.controller_gains import gains_for
 from hdforce.evaluation import compute_metrics
+from hdforce.nodes.graph import baseline_from_record
 
 
 def main() -> None:
@@ -45,9 +43,7 @@ def main() -> None:
         t0 = time.monotonic()
         gains = gains_for(cfg)
         free = simulate(cfg, args.duration, constrained=False, gains=gains)
-        ok = np.all(np.isfinite(free.tau_hat), axis=1)
-        baseline = FreeSpaceBaseline.from_samples(free.time[ok], free.tau_hat[ok],
-                                                  list(cfg.joint_names), cfg.fingerprint())
+        baseline = baseline_from_record(cfg, free, cfg.fingerprint())
         rec = simulate(cfg, args.duration, baseline=baseline, gains=gains)
         wall = time.monotonic() - t0
         m = compute_metrics(cfg, rec, window, {"mode": "lockstep", "processes": 1})

@@ -20,22 +20,18 @@ import json
 import time
 from typing import Any
 
-import numpy as np
-
-from hdforce.baseline import FreeSpaceBaseline
 from hdforce.closed_loop import simulate
 from hdforce.config import Config, load_config
 from hdforce.controller_gains import gains_for
 from hdforce.evaluation import compute_metrics
+from hdforce.nodes.graph import baseline_from_record
 
 
 def run(cfg: Config, duration: float, window: tuple[float, float]) -> dict[str, Any]:
     """compute_metrics of the constrained run of ``cfg`` with its own free-space baseline."""
     gains = gains_for(cfg)
     free = simulate(cfg, duration, constrained=False, gains=gains)
-    ok = np.all(np.isfinite(free.tau_hat), axis=1)
-    baseline = FreeSpaceBaseline.from_samples(free.time[ok], free.tau_hat[ok],
-                                              list(cfg.joint_names), cfg.fingerprint())
+    baseline = baseline_from_record(cfg, free, cfg.fingerprint())
     rec = simulate(cfg, duration, baseline=baseline, gains=gains)
     return compute_metrics(cfg, rec, window, {"mode": "lockstep", "processes": 1})
 

@@ -125,6 +125,12 @@ def _set(raw: dict[str, Any], path: list[Any], value: Any) -> dict[str, Any]:
     (["controller", "gains_file"], "", "controller.gains_file", "non-empty string or null"),
     (["controller", "estimator", "saturation_fraction"], 1.0,
      "controller.estimator.saturation_fraction", "must be < 1"),
+    (["controller", "estimator", "hysteresis_tracker_hz"], 600.0,
+     "controller.estimator.hysteresis_tracker_hz", "must be below the Nyquist frequency"),
+    (["controller", "estimator", "baseline_filter_hz"], -1.0,
+     "controller.estimator.baseline_filter_hz", "must be >= 0"),
+    (["controller", "estimator", "hysteresis_input"], "observer",
+     "controller.estimator.hysteresis_input", "one of"),
     (["colour"], "red", "colour", "unknown key"),
 ])
 def test_bad_values_name_the_file_and_key(path: list[Any], value: Any, key: str,

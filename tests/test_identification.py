@@ -152,7 +152,8 @@ def test_identifies_the_plant_stiffness_and_kinematic_error(told_25_percent_stif
 
 def test_calibration_file_round_trip_and_overlay(told_25_percent_stiff, tmp_path: Path) -> None:
     _, _, fits = told_25_percent_stiff
-    doc = calibration_document(fits, config_name="config_a", source="test")
+    doc = calibration_document(fits, config_name="config_a", source="test",
+                               hysteresis_input="link_tracker")
     path = write_calibration(tmp_path / "calibration.yaml", doc)
     assert load_calibration(path) == doc
     cal = apply_calibration(load_config(CONFIG_A), path)
@@ -163,6 +164,26 @@ def test_calibration_file_round_trip_and_overlay(told_25_percent_stiff, tmp_path
         assert hd.hysteresis.torque == f.values["hysteresis_torque"]
     # the plant is untouched
     assert cal.plant == load_config(CONFIG_A).plant
+    # an element fitted for one estimator input is refused by a configuration running the
+    # other, and a file from before the key (the low-pass's) by the default configuration
+    lowpass = load_config(CONFIG_A).with_overrides(
+        {"controller": {"estimator": {"hysteresis_input": "deflection_lowpass"}}})
+    with pytest.raises(ConfigError, match=r"calibration\.yaml: hysteresis_input: the "
+                                          r"hysteresis element .* was fitted for the estimator "
+                                          r"input link_tracker, .* runs deflection_lowpass"):
+        apply_calibration(lowpass, path)
+    legacy = dict(doc)
+    del legacy["hysteresis_input"]
+    old = write_calibration(tmp_path / "legacy.yaml", legacy)
+    assert apply_calibration(lowpass, old).nominal.module("joint1").harmonic_drive.K_fo == \
+        fits[0].values["K_fo"]
+    with pytest.raises(ConfigError, match=r"legacy\.yaml: hysteresis_input: .* fitted for the "
+                                          r"estimator input deflection_lowpass"):
+        apply_calibration(load_config(CONFIG_A), old)
+    # without an element the input does not matter
+    bare = {**legacy, "nominal": {j: {"harmonic_drive": {"K_fo": 9100.0}}
+                                  for j in legacy["nominal"]}}
+    apply_calibration(load_config(CONFIG_A), write_calibration(tmp_path / "bare.yaml", bare))
 
 
 def test_weak_excitation_is_an_error_naming_the_parameter() -> None:

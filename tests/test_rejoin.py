@@ -138,6 +138,18 @@ def test_enable_in_lockstep_holds_the_simulation_until_the_module_answers(
         time.sleep(0.6)
         bridge._lockstep_tick()
         assert not bridge.rejoin.holding and bridge.braked[0] and bridge.k == k + 1
+        # a caller that keeps asking gets refusals without a second hold in this brake ...
+        ok, why = bridge.rejoin.enable(0)
+        assert not ok and "holds" not in why and not bridge.rejoin.holding, why
+        bridge._lockstep_command(1, bridge.stamp_ns, 0.1)
+        assert bridge.k == k + 2
+        # ... and a release, then a new brake, allows one again
+        bridge.rejoin.braked_command(0, bridge.stamp_ns, 0.0)
+        assert bridge.rejoin.enable(0)[0] and not bridge.braked[0]
+        bridge._engage_safe_state(0, "third")
+        bridge.rejoin.answer_wall[0] = -1.0        # not answering
+        ok, why = bridge.rejoin.enable(0)
+        assert not ok and "the lockstep holds" in why and bridge.rejoin.holding, why
     finally:
         bridge.destroy_node()
 

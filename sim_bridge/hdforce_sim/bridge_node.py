@@ -579,6 +579,7 @@ class SimBridgeNode(Node):
         self.faults.append({"joint": self.names[i], "t": common.ns_to_seconds(self.stamp_ns),
                             "why": why})
         self.counters["timeouts"] += 1
+        self.rejoin.braked(i)
         self.rejoin.publish(i)
         self.get_logger().error(
             f"{self.names[i]}: {why}; safe state at t = {common.ns_to_seconds(self.stamp_ns):.3f}"

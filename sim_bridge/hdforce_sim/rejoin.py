@@ -11,9 +11,11 @@ when it already came, is applied, else the bridge waits for it.
 Lockstep hold: in lockstep (and the real-time warm-up) a refused request also holds the
 simulation at the current sample r - it republishes r and does not step - until the module
 answers r, and releases it there, or until ``enable_hold`` wall seconds have passed (then it
-stays braked and the run steps on). A module restarted with ``--rejoin`` takes wall seconds to
-come up while the others keep the lockstep going; without the hold, where it rejoins, and so
-the transient it rejoins into, would depend on the host's speed. The refusal says that the
+stays braked and the run steps on; requests refuse without holding until the module is braked
+again, so that a caller retrying for a module that never comes back cannot stall the run). A
+module restarted with ``--rejoin`` takes wall seconds to come up while the others keep the
+lockstep going; without the hold, where it rejoins, and so the transient it rejoins into,
+would depend on the host's speed. The refusal says that the
 simulation holds; a later request, after the release, is answered with the release.
 
 The bridge publishes each module's brake state on ``/<joint>/brake`` (latched; released at
@@ -56,6 +58,8 @@ class RejoinControl:
         self.holding: dict[int, float] = {}
         #: Module index -> the release message of a hold, for the next enable request.
         self.held_release: dict[int, str] = {}
+        #: Modules whose hold ran out in their present brake: no second hold until the next.
+        self.hold_spent: set[int] = set()
         self.pubs = [bridge.create_publisher(JointState, common.brake_topic(j),
                                              common.LATCHED_QOS,
                                              event_callbacks=common.QUIET_PUBLISHER)
@@ -74,6 +78,12 @@ class RejoinControl:
         if b.auth is not None:
             b.auth.sign(msg, common.brake_topic(b.names[i]))
         self.pubs[i].publish(msg)
+
+    def braked(self, i: int) -> None:
+        """Module ``i`` was just braked: a new brake episode (one hold allowed again)."""
+        self.hold_spent.discard(i)
+        self.held_release.pop(i, None)
+        self.holding.pop(i, None)
 
     def braked_command(self, i: int, ns: int, value: float) -> None:
         """A valid command of braked module ``i`` (ignored, but it shows the module answers)."""
@@ -97,11 +107,13 @@ class RejoinControl:
         for i, start in list(self.holding.items()):
             if now - start > b.enable_hold:
                 del self.holding[i]
+                self.hold_spent.add(i)
                 ended = True
                 b.get_logger().error(
                     f"{b.names[i]}: no answer to the sample at t = "
                     f"{common.ns_to_seconds(b.stamp_ns):.3f} s within the enable hold of "
-                    f"{b.enable_hold:g} s: still braked; the lockstep steps on")
+                    f"{b.enable_hold:g} s: still braked; the lockstep steps on (no "
+                    f"further hold until it is braked again)")
         return ended
 
     def refusal(self, i: int) -> str:
@@ -133,7 +145,7 @@ class RejoinControl:
             return True, self._release(i)
         why = f"{joint} is not answering: {why}; still braked"
         lockstep = b.realtime is None or b.realtime.warming
-        if not lockstep or b.enable_hold <= 0:
+        if not lockstep or b.enable_hold <= 0 or i in self.hold_spent:
             return False, why
         if i not in self.holding:
             self.holding[i] = time.monotonic()

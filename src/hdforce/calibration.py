@@ -5,6 +5,9 @@ File format (YAML)::
     hdforce_calibration: 1
     config: config_a                     # the configuration it was identified for
     source: experiment | bag PATH
+    hysteresis_input: link_tracker       # the estimator input the hysteresis element was
+                                         # fitted for (absent in files before it: the
+                                         # low-pass, deflection_lowpass)
     nominal:                             # exactly the shape of a configuration's nominal
       joint1:
         harmonic_drive: {K_fo, C_f, K_go, C_g, kinematic_error: [...], hysteresis: {...}}
@@ -19,7 +22,9 @@ File format (YAML)::
         samples: ...
 
 :func:`apply_calibration` deep-merges ``nominal`` into a configuration's ``nominal`` section
-and validates the result: an error names the calibration file and the key.
+and validates the result: an error names the calibration file and the key. A hysteresis
+element fitted for one input (``controller.estimator.hysteresis_input``) is refused by a
+configuration that runs the other: the element is not the same.
 """
 
 from __future__ import annotations
@@ -38,14 +43,19 @@ from hdforce.identification import DriveFit
 #: Format version of the file.
 VERSION = 1
 
-_TOP_KEYS = ("hdforce_calibration", "config", "source", "nominal", "fit", "identify_seconds")
+_TOP_KEYS = ("hdforce_calibration", "config", "source", "hysteresis_input", "nominal", "fit",
+             "identify_seconds")
+#: The element's input of a file that does not say (written before the key existed).
+LEGACY_HYSTERESIS_INPUT = "deflection_lowpass"
 
 
 def calibration_document(fits: Sequence[DriveFit], *, config_name: str, source: str,
-                         seconds: float | None = None) -> dict[str, Any]:
-    """The YAML document of ``fits`` (see the module docstring)."""
+                         hysteresis_input: str, seconds: float | None = None
+                         ) -> dict[str, Any]:
+    """The YAML document of ``fits`` (see the module docstring); ``hysteresis_input`` is the
+    estimator input (``controller.estimator.hysteresis_input``) the fit was made for."""
     doc: dict[str, Any] = {"hdforce_calibration": VERSION, "config": config_name,
-                           "source": source}
+                           "source": source, "hysteresis_input": hysteresis_input}
     if seconds is not None:
         doc["identify_seconds"] = round(float(seconds), 3)
     doc["nominal"] = {f.joint: f.nominal_section() for f in fits}
@@ -111,6 +121,10 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     for key in doc:
         if key not in _TOP_KEYS:
             raise ConfigError(file, str(key), "unknown key")
+    hys_input = doc.get("hysteresis_input", LEGACY_HYSTERESIS_INPUT)
+    if hys_input not in ("link_tracker", "deflection_lowpass"):
+        raise ConfigError(file, "hysteresis_input", f"must be link_tracker or "
+                                                    f"deflection_lowpass, got {hys_input!r}")
     nominal = doc.get("nominal")
     if not isinstance(nominal, Mapping) or not nominal:
         raise ConfigError(file, "nominal", "is required: a mapping joint -> parameters")
@@ -131,8 +145,9 @@ def apply_calibration(config: Config, path: str | Path) -> Config:
     Raises
     ------
     ConfigError
-        The file is malformed, names a joint the configuration does not have, or a value is
-        invalid (the message names the calibration file and the key).
+        The file is malformed, names a joint the configuration does not have, a value is
+        invalid, or its hysteresis element was fitted for another estimator input than the
+        configuration runs (the message names the calibration file and the key).
     """
     file = str(path)
     doc = load_calibration(path)
@@ -143,9 +158,20 @@ def apply_calibration(config: Config, path: str | Path) -> Config:
                               f"unknown joint for {config.path}; known: "
                               f"{', '.join(config.joint_names)}")
     try:
-        return config.with_overrides({"nominal": dict(nominal)})
+        out = config.with_overrides({"nominal": dict(nominal)})
     except ConfigError as exc:
         raise ConfigError(file, exc.key, exc.problem) from None
+    fitted = doc.get("hysteresis_input", LEGACY_HYSTERESIS_INPUT)
+    runs = config.controller.estimator.hysteresis_input
+    with_element = [j for j, entry in nominal.items()
+                    if (entry.get("harmonic_drive") or {}).get("hysteresis")]
+    if with_element and fitted != runs:
+        raise ConfigError(file, "hysteresis_input",
+                          f"the hysteresis element ({', '.join(with_element)}) was fitted for "
+                          f"the estimator input {fitted}, and {config.path} runs {runs} "
+                          f"(controller.estimator.hysteresis_input): identify again, or set "
+                          f"it to {fitted}")
+    return out
 
 
 def describe(doc: Mapping[str, Any]) -> list[str]:

@@ -84,8 +84,9 @@ class HysteresisInput:
     resolution (N times finer on the link side) carries the deflection's small motions and the
     link encoder's noise is filtered without a lag at constant velocity.
     ``deflection_lowpass``: ``theta_m / N - q`` through a causal first-order low-pass (exact
-    discretization). The first sample starts either filter on itself. The torque estimator and
-    the identification (:mod:`hdforce.identification`) both run this class.
+    discretization). The first sample starts either filter on itself. The torque estimator
+    runs this class; the identification (:mod:`hdforce.identification`) runs it for
+    ``deflection_lowpass`` and fits the tracker's element on the zero-phase deflection.
 
     Parameters
     ----------

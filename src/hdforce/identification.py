@@ -368,6 +368,10 @@ def _segment_signals(rec: ModuleRecording, module: ModuleParams, opts: Identific
     # the hysteresis element's input: the estimator's low-passed deflection, or the true
     # deflection's best offline estimate for the link tracker (IdentificationOptions)
     if opts.element_input.hysteresis_input == "link_tracker":
+        if not 0.0 < opts.element_fit_hz < 0.5 / T:
+            raise IdentificationError(f"{rec.joint}: element_fit_hz {opts.element_fit_hz:g} Hz "
+                                      f"is not below the samples' Nyquist frequency "
+                                      f"({0.5 / T:g} Hz)")
         sos = butter(2, opts.element_fit_hz, fs=1.0 / T, output="sos")
         d_h = th / N - sosfiltfilt(sos, rec.link_angle)
     else:

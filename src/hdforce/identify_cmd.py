@@ -248,7 +248,8 @@ def identify(config: Config, out: Path, *, bag: Path | None = None,
                 f"{f['what']}; its samples from then on are not used")
     t0 = time.monotonic()
     recs = recordings_from_bag(bag, config)
-    # the hysteresis element is fitted on the input the estimator will run it with
+    # the hysteresis element is fitted for the input the estimator will run it with
+    # (IdentificationOptions: the same low-pass, or the tracker's target, the true deflection)
     options = IdentificationOptions(element_input=config.controller.estimator)
     fits = []
     for j, segs in recs.items():
@@ -258,7 +259,8 @@ def identify(config: Config, out: Path, *, bag: Path | None = None,
                 f"lost messages)")
         fits.append(identify_drive(segs, config.nominal.module(j), options))
     seconds = time.monotonic() - t0
-    doc = calibration_document(fits, config_name=config.name, source=source, seconds=seconds)
+    doc = calibration_document(fits, config_name=config.name, source=source, seconds=seconds,
+                               hysteresis_input=config.controller.estimator.hysteresis_input)
     write_calibration(out, doc)
     figures = [plot_fit(recs[f.joint], config, f, out.with_name(f"{out.stem}_{f.joint}.png"))
                for f in fits]

@@ -193,22 +193,24 @@ class EstimatorParams:
         resolution, the link encoder's noise filtered, no lag on a link moving at constant
         velocity. ``deflection_lowpass``: the measured deflection ``θ_m/N - q`` through a causal
         first-order low-pass at ``hysteresis_filter_hz``, whose lag on a moving link is a
-        deflection bias. ``hdforce identify`` fits the element on the same input.
+        deflection bias. ``hdforce identify`` fits the element for that input: through the
+        same low-pass, or, for the tracker, on the true deflection's best offline estimate
+        (:class:`hdforce.identification.IdentificationOptions`); a calibration records which.
     hysteresis_filter_hz : float
         ``deflection_lowpass``: the low-pass's cutoff (Hz).
     hysteresis_tracker_hz, hysteresis_tracker_damping : float
         ``link_tracker``: the tracking filter's natural frequency (Hz) and damping ratio.
     baseline_filter_hz : float
         Cutoff (Hz) of the zero-phase low-pass applied, when the free-space baseline τ_free(t)
-        of eq. 15 is built, to the column of each joint whose estimator compensates a
-        kinematic error (``nominal.<joint>.harmonic_drive.kinematic_error``, i.e. a calibrated
-        drive; :meth:`hdforce.baseline.FreeSpaceBaseline.low_passed`); 0: none. Such a
+        of eq. 15 is built, to the column of each joint whose estimator was told a calibrated
+        drive (``nominal.<joint>.harmonic_drive``: a kinematic error or a hysteresis element;
+        :meth:`hdforce.baseline.FreeSpaceBaseline.low_passed`); 0: none. Such a
         baseline's fast content (the drive's vibration and the estimator's errors on it, the
         true kinematic-error ripple, which follows the wave-generator angle and not the time)
-        does not repeat in the constrained run. A joint without a kinematic-error model keeps
-        its raw column: its estimate carries the kinematic error as phantom torque in both
-        runs, nearly in phase, and the raw baseline cancels part of it (config a on the data
-        sheet: 1.13 N rms raw, 1.40 N filtered at 1.5 Hz; docs/calibration.md).
+        does not repeat in the constrained run. A data-sheet joint keeps its raw column: its
+        estimate carries the kinematic error as phantom torque in both runs, nearly in phase,
+        and the raw baseline cancels part of it (config a on the data sheet: 1.13 N rms raw,
+        1.40 N filtered at 1.5 Hz; docs/calibration.md).
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID

@@ -202,6 +202,13 @@ def parse_config(data: Any, file: str = "<config>") -> Config:
                               f"must be below the Nyquist frequency of the control period "
                               f"({nyquist:g} Hz for simulation.control_period "
                               f"{simulation.control_period:g} s), got {bw:g} Hz")
+    for key in ("hysteresis_tracker_hz", "baseline_filter_hz"):
+        bw = getattr(controller.estimator, key)
+        if bw >= nyquist:
+            raise ConfigError(file, f"controller.estimator.{key}",
+                              f"must be below the Nyquist frequency of the control period "
+                              f"({nyquist:g} Hz for simulation.control_period "
+                              f"{simulation.control_period:g} s), got {bw:g} Hz")
     if plant.modules[0].mounting != "serial":
         raise ConfigError(file, "plant.modules[0].mounting",
                           "the first module is on the base: use serial")

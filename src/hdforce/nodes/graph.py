@@ -863,9 +863,17 @@ def baseline_key(config: Config, duration: float) -> str:
     return h.hexdigest()[:20]
 
 
+def _calibrated(config: Config, joint: str) -> bool:
+    """Whether ``joint``'s estimator was told a calibrated drive: a kinematic-error model or a
+    hysteresis element (neither is on a data sheet)."""
+    hd = config.nominal.module(joint).harmonic_drive
+    return bool(hd.kinematic_error) or hd.hysteresis.torque > 0.0
+
+
 def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpaceBaseline:
     """τ_free per joint over time from a free-space run's telemetry (the modules' own τ̂);
-    the joints whose estimator compensates a kinematic error (a calibrated drive) through the
+    the joints whose estimator was told a calibrated drive (a kinematic error or a hysteresis
+    element) through the
     zero-phase low-pass ``controller.estimator.baseline_filter_hz``
     (:meth:`FreeSpaceBaseline.low_passed`; docs/calibration.md)."""
     ok = np.all(np.isfinite(record.tau_hat), axis=1)
@@ -873,8 +881,7 @@ def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpa
         raise RunError("the free-space run produced no torque estimates")
     raw = FreeSpaceBaseline.from_samples(record.time[ok], record.tau_hat[ok],
                                          list(config.joint_names), key)
-    calibrated = [j for j in config.joint_names
-                  if config.nominal.module(j).harmonic_drive.kinematic_error]
+    calibrated = [j for j in config.joint_names if _calibrated(config, j)]
     return raw.low_passed(config.controller.estimator.baseline_filter_hz, calibrated)
 
 
