@@ -33,7 +33,6 @@ from hdforce.identification import (
     IdentificationError,
     IdentificationOptions,
     ModuleRecording,
-    causal_lowpass,
     dahl_response,
     identify_drive,
 )
@@ -237,6 +236,16 @@ def test_estimator_subtracts_the_calibrated_kinematic_error() -> None:
                                                                    abs=1e-9)
 
 
+def _causal_lowpass_reference(x: np.ndarray, cutoff_hz: float, period: float) -> np.ndarray:
+    """First-order causal low-pass (exact discretization) started at x[0], by
+    scipy.signal.lfilter: the independent reference of the ``deflection_lowpass`` input."""
+    from scipy.signal import lfilter
+
+    a = math.exp(-2.0 * math.pi * cutoff_hz * period)
+    y, _ = lfilter([1.0 - a], [1.0, -a], x, zi=[a * x[0]])
+    return np.asarray(y)
+
+
 def _alpha_beta_reference(y: np.ndarray, bandwidth_hz: float, damping: float,
                           period: float) -> np.ndarray:
     """The alpha-beta tracker's angle as a linear system (scipy.signal.dlsim), started on
@@ -277,7 +286,8 @@ def test_estimator_hysteresis_equals_the_offline_recursion(kind: str) -> None:
         x = theta / mod.gear_ratio - _alpha_beta_reference(
             q, params.hysteresis_tracker_hz, params.hysteresis_tracker_damping, period)
     else:
-        x = causal_lowpass(theta / mod.gear_ratio - q, params.hysteresis_filter_hz, period)
+        x = _causal_lowpass_reference(theta / mod.gear_ratio - q,
+                                      params.hysteresis_filter_hz, period)
     ref = dahl_response(x, 0.6, 3e4)
     assert np.max(np.abs(got - ref)) < 1e-9
     # the batch form the identification runs is the same recursion

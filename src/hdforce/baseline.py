@@ -160,8 +160,8 @@ class FreeSpaceBaseline:
         ``3 / cutoff_hz`` seconds by an odd reflection about the value that a parabola fitted
         to the last ``1 / cutoff_hz`` seconds takes at the end, so that the trend holds
         there without anchoring on one noisy sample (the baseline is read up to the end of the
-        run it was recorded for). What it removes
-        is what does not repeat in the constrained run of the same motion: the drive's
+        run it was recorded for). What it removes is what does not repeat in the constrained
+        run of the same motion: the drive's
         vibration, the encoders' noise and the kinematic error's ripple, which follows the
         wave-generator angle, not the time (the constrained run's deflection moves that angle
         by tenths of a radian). Needs at least 3 samples and a cutoff under Nyquist.
@@ -179,7 +179,7 @@ class FreeSpaceBaseline:
             raise BaselineError("<memory>", f"filter cutoff {cutoff_hz:g} Hz is not in "
                                             f"(0, {0.5 / dt:g}) Hz")
         grid = t[0] + dt * np.arange(t.size)
-        even = np.column_stack([np.interp(grid, t, self.torque[:, j]) for j in range(self.n)])
+        even = np.column_stack([np.interp(grid, t, self.torque[:, j]) for j in cols])
         sos = butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
         pad = min(t.size - 1, math.ceil(3.0 / (cutoff_hz * dt)))
         fit = max(2, min(t.size, math.ceil(1.0 / (cutoff_hz * dt))))
@@ -187,8 +187,8 @@ class FreeSpaceBaseline:
                               even, _reflect(even[-fit:], even[-pad - 1:-1][::-1])])
         smooth = sosfiltfilt(sos, ext, axis=0, padtype=None)[pad:pad + t.size]
         back = np.array(self.torque)
-        for j in cols:
-            back[:, j] = np.interp(t, grid, smooth[:, j])
+        for k, j in enumerate(cols):
+            back[:, j] = np.interp(t, grid, smooth[:, k])
         return FreeSpaceBaseline.from_samples(t, back, self.names, self.fingerprint)
 
     def save(self, path: str | Path) -> None:

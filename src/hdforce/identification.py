@@ -292,17 +292,6 @@ def dahl_response(delta: FloatArray, torque: float, stiffness: float,
     return z
 
 
-def causal_lowpass(x: FloatArray, cutoff_hz: float, period: float) -> FloatArray:
-    """First-order causal low-pass (exact discretization), starting at ``x[0]``."""
-    from scipy.signal import lfilter
-
-    a = math.exp(-2.0 * math.pi * cutoff_hz * period)
-    xs = np.asarray(x, dtype=float)
-    y, _ = lfilter([1.0 - a], [1.0, -a], xs, zi=[a * xs[0]])
-    out: FloatArray = y
-    return out
-
-
 @dataclass
 class _Signals:
     """The preprocessed samples of one module (after trimming)."""

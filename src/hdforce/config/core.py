@@ -195,17 +195,13 @@ def parse_config(data: Any, file: str = "<config>") -> Config:
     simulation = _simulation(top.get("simulation", {}), file)
     controller = _controller(top.get("controller", {}), file)
     nyquist = 0.5 / simulation.control_period
-    for key in ("link_bandwidth", "motor_bandwidth"):
-        bw = getattr(controller.velocity_observer, key)
+    for section, key in (("velocity_observer", "link_bandwidth"),
+                         ("velocity_observer", "motor_bandwidth"),
+                         ("estimator", "hysteresis_tracker_hz"),
+                         ("estimator", "baseline_filter_hz")):
+        bw = getattr(getattr(controller, section), key)
         if bw >= nyquist:
-            raise ConfigError(file, f"controller.velocity_observer.{key}",
-                              f"must be below the Nyquist frequency of the control period "
-                              f"({nyquist:g} Hz for simulation.control_period "
-                              f"{simulation.control_period:g} s), got {bw:g} Hz")
-    for key in ("hysteresis_tracker_hz", "baseline_filter_hz"):
-        bw = getattr(controller.estimator, key)
-        if bw >= nyquist:
-            raise ConfigError(file, f"controller.estimator.{key}",
+            raise ConfigError(file, f"controller.{section}.{key}",
                               f"must be below the Nyquist frequency of the control period "
                               f"({nyquist:g} Hz for simulation.control_period "
                               f"{simulation.control_period:g} s), got {bw:g} Hz")
