@@ -297,6 +297,56 @@ def test_estimator_hysteresis_equals_the_offline_recursion(kind: str) -> None:
         TorqueEstimator(cal, params)
 
 
+@pytest.mark.parametrize("kind", ["link_tracker", "deflection_lowpass"])
+def test_the_element_state_round_trips_and_its_small_motion_spring(kind: str) -> None:
+    """What the loop check (hdforce.loop_stability) reads and writes: the input filter's and
+    the element's state, written into a fresh estimator, continue the same estimates; the
+    small-motion element is the spring σ_h about its centre, which the exact Dahl step
+    approaches for small steps from the centre of its loop; reset undoes it."""
+    cfg = load_config(CONFIG_A)
+    mod = cfg.nominal.module("joint1")
+    hys = HysteresisParams(torque=0.6, stiffness=3e4)
+    cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, hysteresis=hys))
+    params = EstimatorParams(hysteresis_input=kind)
+    period = 1e-3
+    a, b = TorqueEstimator(cal, params, period), TorqueEstimator(cal, params, period)
+    t = np.arange(400) * period
+    theta = 30.0 * np.sin(0.5 * t)
+    q = theta / mod.gear_ratio - 1e-4 * np.sin(2 * math.pi * 3.0 * t)
+    for k in range(200):
+        a.estimate(theta[k], q[k])
+    assert a.hysteresis_input is not None and b.hysteresis_input is not None
+    assert all(math.isnan(v) for v in b.hysteresis_input.state)
+    b.hysteresis_input.set_state(a.hysteresis_input.state)
+    b.set_element_state(*a.element_state)
+    for k in range(200, 400):
+        assert b.estimate(theta[k], q[k]).tau == a.estimate(theta[k], q[k]).tau
+    with pytest.raises(ValueError, match="state values"):
+        b.hysteresis_input.set_state((0.0, 0.0, 0.0))
+    # the small-motion spring, against the exact step from the centre of the loop
+    centre_in = a.hysteresis_input.state
+    x_last, _ = a.element_state
+    exact = TorqueEstimator(cal, params, period)
+    spring = TorqueEstimator(cal, params, period)
+    for est in (exact, spring):
+        est.hysteresis_input.set_state(centre_in)          # type: ignore[union-attr]
+    exact.set_element_state(x_last, 0.0)
+    spring.small_motion_element(x_last)
+    bare = TorqueEstimator(mod, params)
+    motor, link = theta[399] + 1e-6, q[399]
+    got = spring.estimate(motor, link).tau - bare.estimate(motor, link).tau
+    step = exact.estimate(motor, link).tau - bare.estimate(motor, link).tau
+    x_now, _ = exact.element_state
+    assert got == pytest.approx(3e4 * (x_now - x_last), rel=1e-9)
+    assert step == pytest.approx(got, rel=3e4 * abs(x_now - x_last) / 0.6)
+    spring.reset()
+    fresh = TorqueEstimator(cal, params, period)
+    for k in range(400):
+        assert spring.estimate(theta[k], q[k]).tau == fresh.estimate(theta[k], q[k]).tau
+    with pytest.raises(ValueError, match="no hysteresis element"):
+        bare.small_motion_element(0.0)
+
+
 def test_the_link_tracker_input_carries_the_motor_side_vibration_of_a_slow_link() -> None:
     """A link moving slowly (0.1 rad/s, as a link held by the surface) read by a 20-bit
     encoder with 2 µrad noise, and a drive vibrating at 100 Hz with 5 µrad on the motor side:

@@ -24,6 +24,7 @@ import control
 import numpy as np
 import pytest
 import scipy.linalg
+import yaml
 
 from hdforce import loop_stability as ls
 from hdforce.cli import main
@@ -417,6 +418,140 @@ def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
     assert not any(src.endswith("_micro") for src, _ in none)
 
 
+def _told_the_plant(cfg: Config, element: bool = True, kinematic: bool = True) -> Config:
+    """``cfg`` with each module told its simulated drive's kinematic error and hysteresis
+    element (what a perfect ``hdforce identify`` would write)."""
+    nominal: dict[str, Any] = {}
+    for mod in cfg.plant.modules:
+        tr = mod.transmission
+        hd: dict[str, Any] = {}
+        if kinematic:
+            hd["kinematic_error"] = [{"order": h.order, "amplitude": h.amplitude,
+                                      "phase": h.phase} for h in tr.kinematic_error]
+        if element:
+            hd["hysteresis"] = {"torque": tr.hysteresis.torque,
+                                "stiffness": tr.hysteresis.stiffness}
+        nominal[mod.name] = {"harmonic_drive": hd}
+    return cfg.with_overrides({"nominal": nominal})
+
+
+def test_kinematic_error_enters_the_plant_like_the_nonlinear_drive(
+        config_a: tuple[Config, Gains]) -> None:
+    """The linear plant with a kinematic error against the Jacobian of the nonlinear module
+    written here (δ = θ/N + ke(θ) - q, the rotor feeling (1/N + ke′(θ)) τ, as the simulated
+    drive does), at an operating motor angle that motor_angle_at solves for."""
+    harmonics = config_a[0].plant.module("joint2").transmission.kinematic_error
+    assert harmonics
+
+    def ke(th: float) -> float:
+        return sum(h.amplitude * math.sin(h.order * th + h.phase) for h in harmonics)
+
+    def dke(th: float) -> float:
+        return sum(h.amplitude * h.order * math.cos(h.order * th + h.phase) for h in harmonics)
+
+    N, M, kq, cq, J, b, K, c = 100.0, 0.8, 3.0, 0.5, 1.2e-4, 2e-4, 9.0e3, 2.0
+    q0, qd0, delta0 = 0.7, 0.15, 4.0e-4
+    theta0, kappa, curvature = ls.motor_angle_at(harmonics, N, q0 + delta0)
+    assert theta0 / N + ke(theta0) == pytest.approx(q0 + delta0, abs=1e-14)
+    assert kappa == pytest.approx(dke(theta0), rel=1e-12)
+    w0 = qd0 / (1.0 / N + kappa)
+
+    def f(x: np.ndarray) -> np.ndarray:
+        q, qd, th, thd = x
+        r = 1.0 / N + dke(th)
+        tau = K * (th / N + ke(th) - q) + c * (r * thd - qd)
+        return np.array([qd, (tau - kq * q - cq * qd) / M, thd, (-r * tau - b * thd) / J])
+
+    x0 = np.array([q0, qd0, theta0, w0])
+    tau0 = K * delta0                 # δ̇_0 = r θ̇_0 - q̇_0 = 0 by the choice of θ̇_0
+    jac = np.zeros((4, 4))
+    for j, hj in enumerate((1e-7, 1e-5, 1e-5, 1e-3)):
+        e = np.zeros(4)
+        e[j] = hj
+        jac[:, j] = (f(x0 + e) - f(x0 - e)) / (2.0 * hj)
+    p = ls.ModulePlant(inertia=M, link_stiffness=kq, link_damping=cq, rotor_inertia=J,
+                       rotor_damping=b, drive_stiffness=K, drive_damping=c, gear_ratio=N,
+                       kinematic_slope=kappa, kinematic_curvature=curvature, torque=tau0,
+                       motor_velocity=w0)
+    A, _, _ = ls.continuous_plant(p)
+    np.testing.assert_allclose(A, jac, rtol=1e-6, atol=1e-6 * np.abs(jac).max())
+    A_locked, _, _ = ls.continuous_plant(p, "locked")
+    np.testing.assert_allclose(A_locked, jac[2:, 2:], rtol=1e-6,
+                               atol=1e-6 * np.abs(jac[3]).max())
+
+
+def test_a_module_told_its_kinematic_error_is_checked_with_it(
+        config_a: tuple[Config, Gains]) -> None:
+    """A calibrated module's estimate subtracts ke(θ_m), so the check's plant must carry it:
+    told the plant's kinematic error, config a's loop is what it is without one (to 10⁻³);
+    with the plant built as if the drive had none (ke′ = ke″ = 0), the law sees a phantom
+    stiffness of the link's rigid motion, K_s N ke′, and the check calls it unstable (the
+    ``hdforce gains`` report of every calibrated configuration before)."""
+    cfg, g = config_a
+    told = _told_the_plant(cfg, element=False)
+    times = ls.task_times(cfg)
+    plain = ls.analyze_module(cfg, "joint2", g, variants=[("nominal", "free")], times=times,
+                              margins=False)[("nominal", "free")]
+    with_ke = ls.analyze_module(told, "joint2", g, times=times, margins=False)
+    for variant, result in with_ke.items():
+        assert result.stable, f"{variant}: {result.spectral_radius}"
+    for a, b in zip(plain.points, with_ke[("nominal", "free")].points, strict=True):
+        assert b.spectral_radius == pytest.approx(a.spectral_radius, abs=1e-3)
+    ((ref, _),) = ls.references(told, [times[1]])
+    op = ls.operating_point(told, "joint2", ref)
+    harmonics = told.nominal.module("joint2").harmonic_drive.kinematic_error
+    ke0 = ls.kinematic_error(harmonics, op.motor_angle)[0]
+    N = told.nominal.module("joint2").gear_ratio
+    assert op.motor_angle / N + ke0 - op.q == pytest.approx(op.deflection, abs=1e-13)
+    assert op.plant.kinematic_slope != 0.0
+    real = ls.motor_angle_at
+    try:
+        ls.motor_angle_at = lambda h, n, x: (real(h, n, x)[0], 0.0, 0.0)  # type: ignore
+        without = ls.analyze_module(told, "joint2", g, variants=[("nominal", "free")],
+                                    times=times, margins=False)[("nominal", "free")]
+    finally:
+        ls.motor_angle_at = real
+    assert not without.stable
+
+
+@pytest.mark.parametrize("kind", ["link_tracker", "deflection_lowpass"])
+def test_the_law_element_is_held_or_a_spring_on_its_filtered_input(
+        config_a: tuple[Config, Gains], kind: str) -> None:
+    """A calibrated law's hysteresis element in the linearization: held (saturated) it adds
+    nothing to the law's direct gains; at the centre of its loop (``micro``) it is the spring
+    σ_h on its input, so that the command's direct gain from q grows by K_T σ_h ∂x/∂q / N,
+    with ∂x/∂q = -l1 through the tracker (its correction gain) or -(1 - α) through the
+    low-pass, and from θ_m by -K_T σ_h ∂x/∂θ_m / N likewise (∂x/∂θ_m = 1/N or (1 - α)/N)."""
+    cfg, g = config_a
+    base = cfg.with_overrides({"controller": {"estimator": {"hysteresis_input": kind}}})
+    told = _told_the_plant(base, kinematic=False)
+    bare = _told_the_plant(base, element=False, kinematic=False)
+    ((ref, warm),) = ls.references(told, [T0])
+    dt = cfg.simulation.control_period
+    laws = {}
+    for name, c, view in (("bare", bare, "held"), ("held", told, "held"),
+                          ("micro", told, "micro")):
+        baseline = ls.free_space_baseline(c, T0 + 1.0)
+        op = ls.operating_point(c, "joint1", ref)
+        law, s0, y0 = ls.law_at(c, "joint1", g, baseline, op, warm, view)
+        laws[name] = ls.linearize_law(law, s0, y0, T0, dt)
+    np.testing.assert_allclose(laws["held"].D, laws["bare"].D, rtol=1e-7)
+    est = told.controller.estimator
+    if kind == "link_tracker":
+        l1, _ = observer_gains(est.hysteresis_tracker_hz, est.hysteresis_tracker_damping, dt)
+        dx_dq, dx_dtheta = -l1, 1.0
+    else:
+        a = math.exp(-2.0 * math.pi * est.hysteresis_filter_hz * dt)
+        dx_dq, dx_dtheta = -(1.0 - a), 1.0 - a
+    mod = told.nominal.module("joint1")
+    N = mod.gear_ratio
+    sigma = mod.harmonic_drive.hysteresis.stiffness
+    K_T = told.controller.transmission.torque_gain
+    diff = laws["micro"].D[0] - laws["held"].D[0]
+    assert diff[1] == pytest.approx(-K_T * sigma * dx_dq / N, rel=1e-3)
+    assert diff[0] == pytest.approx(-K_T * sigma * dx_dtheta / N / N, rel=1e-3)
+
+
 # ----------------------------------------------------------------------------------------
 # (d) hdforce gains and the gains file
 
@@ -458,3 +593,35 @@ def test_cli_gains_prints_the_loop_line_and_writes_it(
     save_gains(dataclasses.replace(g, loop={}), old)
     assert "loop" not in old.read_text()
     assert load_gains(old, load_config(IDEAL_B)).loop == {}
+
+
+def test_cli_gains_checks_the_calibrated_loop(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """``hdforce gains --calibration``: the loop run --calibration drives, with the estimator
+    told the drive's kinematic error and hysteresis element (here the simulated drive's own,
+    written as a calibration file), checked stable in every variant; a calibration for
+    another configuration's joints is one line, exit 2."""
+    cfg = load_config(CONFIG_A)
+    nominal = {}
+    for mod in cfg.plant.modules:
+        tr = mod.transmission
+        nominal[mod.name] = {"harmonic_drive": {
+            "K_fo": 9.0e3,
+            "kinematic_error": [{"order": h.order, "amplitude": h.amplitude, "phase": h.phase}
+                                for h in tr.kinematic_error],
+            "hysteresis": {"torque": tr.hysteresis.torque, "stiffness": tr.hysteresis.stiffness}}}
+    cal = tmp_path / "calibration.yaml"
+    cal.write_text(yaml.safe_dump({"hdforce_calibration": 1, "hysteresis_input": "link_tracker",
+                                   "nominal": nominal}))
+    assert main(["gains", "--config", CONFIG_A, "--calibration", str(cal)]) == 0
+    text = capsys.readouterr().out
+    radii = [float(m.group(1)) for m in re.finditer(r"loop: spectral radius ([\d.]+)", text)]
+    assert len(radii) == 10, text              # 2 modules x 5 variants
+    assert all(r < 1.0 for r in radii), text
+    assert "UNSTABLE" not in text
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"hdforce_calibration": 1,
+                                   "nominal": {"joint3": {"harmonic_drive": {"K_fo": 9.0e3}}}}))
+    assert main(["gains", "--config", CONFIG_A, "--calibration", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.yaml: nominal.joint3: unknown joint" in err[0]

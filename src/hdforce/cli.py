@@ -63,19 +63,24 @@ def _load(target: str) -> Subcommand:
 
 
 class _GainsCommand:
-    """``hdforce gains --config CONFIG [--out GAINS.yaml] [--no-loop]``.
+    """``hdforce gains --config CONFIG [--calibration CAL.yaml] [--out GAINS.yaml] [--no-loop]``.
 
     After the synthesis, each module's sampled loop is checked (:mod:`hdforce.loop_stability`:
     spectral radius, gain and delay margins at 8 points of the task) and one ``loop:`` line
     per module is printed and written to the gains file's ``loop`` section, followed by the
     same check with the link held by the constraint, on the plant's true parameters, and on
     the drive stiffened by its hysteresis element (the plant's; a calibrated module's own).
+    ``--calibration`` overlays ``hdforce identify``'s output on the nominal parameters first,
+    as ``hdforce run --calibration`` does: the loop that run will drive.
     """
 
     def add_parser(self, subparsers: Any) -> None:
         p = subparsers.add_parser("gains", help=COMMANDS["gains"][1],
                                   description=COMMANDS["gains"][1])
         p.add_argument("--config", required=True, help="configuration YAML")
+        p.add_argument("--calibration", default=None, metavar="CALIBRATION.yaml",
+                       help="hdforce identify's output, overlaid on the nominal parameters "
+                            "(the loop is checked with the calibrated estimator)")
         p.add_argument("--out", default=None,
                        help="gains YAML to write (default: print only)")
         p.add_argument("--no-loop", action="store_true",
@@ -89,6 +94,9 @@ class _GainsCommand:
         from hdforce.lmi import synthesize
 
         config = load_config(args.config)
+        if args.calibration is not None:
+            from hdforce.calibration import apply_calibration
+            config = apply_calibration(config, args.calibration)
         g = synthesize(config.controller.synthesis)
         loop_lines: list[str] = []
         if not args.no_loop:

@@ -124,6 +124,26 @@ class HysteresisInput:
             self._y = self._alpha * self._y + (1.0 - self._alpha) * delta
         return self._y
 
+    @property
+    def state(self) -> tuple[float, ...]:
+        """The filter's state: the tracker's (q̂, q̂̇) (rad, rad/s) for ``link_tracker``, the
+        low-pass output (rad) for ``deflection_lowpass``; NaNs before the first sample."""
+        if self.kind == "link_tracker":
+            t = self._tracker
+            return (t.angle, t.velocity) if t.initialized else (math.nan, math.nan)
+        return (self._y,)
+
+    def set_state(self, values: tuple[float, ...]) -> None:
+        """Write a :attr:`state` back (a linearization places and perturbs the filter)."""
+        if len(values) != len(self.state):
+            raise ValueError(f"{self.kind} has {len(self.state)} state values, got "
+                             f"{len(values)}")
+        if self.kind == "link_tracker":
+            self._tracker.initialized = True
+            self._tracker.angle, self._tracker.velocity = (float(v) for v in values)
+        else:
+            self._y = float(values[0])
+
     def series(self, motor_angle: FloatArray, link_angle: FloatArray) -> FloatArray:
         """The input along recorded samples (from a fresh state; the state is left reset)."""
         self.reset()
@@ -223,6 +243,7 @@ class TorqueEstimator:
             self._hys_input = HysteresisInput(params, module.gear_ratio, period)
         self._hys_in = math.nan
         self._z = 0.0
+        self._spring_centre = math.nan
 
     def reset(self) -> None:
         """Forget the held estimate, the hysteresis state and the counters."""
@@ -234,11 +255,37 @@ class TorqueEstimator:
             self._hys_input.reset()
         self._hys_in = math.nan
         self._z = 0.0
+        self._spring_centre = math.nan
 
     @property
     def hysteresis_torque(self) -> float:
         """The Dahl element's present torque z (N·m); 0 without one."""
         return self._z
+
+    @property
+    def hysteresis_input(self) -> HysteresisInput | None:
+        """What drives the Dahl element (None without one)."""
+        return self._hys_input
+
+    @property
+    def element_state(self) -> tuple[float, float]:
+        """The Dahl element's (previous input x (rad, NaN before the first sample), z (N·m))."""
+        return self._hys_in, self._z
+
+    def set_element_state(self, last_input: float, z: float) -> None:
+        """Write an :attr:`element_state` back; ``last_input`` NaN makes the next sample
+        start the element without a step (z held)."""
+        self._hys_in = float(last_input)
+        self._z = float(z)
+
+    def small_motion_element(self, centre: float) -> None:
+        """For a linearization only: the element becomes the spring it is for small motions
+        about the centre of its loop, ``z = σ_h (x - centre)`` (N·m, x and ``centre`` in rad),
+        the exact Dahl step's first order without its curvature (which a finite difference
+        would read as a stiffness error of σ_h |Δx| / (2 τ_h)). :meth:`reset` undoes it."""
+        if not self._hys_torque > 0.0:
+            raise ValueError("no hysteresis element to linearize")
+        self._spring_centre = float(centre)
 
     def kinematic_error(self, motor_angle: float) -> float:
         """The calibrated kinematic error ke(theta_m) (rad, link side); 0 without one."""
@@ -251,7 +298,9 @@ class TorqueEstimator:
         """One exact Dahl step on :class:`HysteresisInput` + ke; the element's torque (N·m)."""
         assert self._hys_input is not None
         x = self._hys_input.update(motor_angle, link_angle) + ke
-        if not math.isnan(self._hys_in):
+        if not math.isnan(self._spring_centre):
+            self._z = self._hys_rate * self._hys_torque * (x - self._spring_centre)
+        elif not math.isnan(self._hys_in):
             step = x - self._hys_in
             if step != 0.0:
                 target = math.copysign(self._hys_torque, step)

@@ -10,8 +10,10 @@ plant (continuous, then zero-order hold over ``T``)
     ``x = [q, q̇, θ_m, θ̇_m]`` (rad, rad/s, motor rad, motor rad/s; perturbations)::
 
         M_ii q̈  = K_s δ + c_t δ̇ - k_q q - c_q q̇              (eq. 17, row i, linearized)
-        J_m θ̈_m = τ_m - (K_s δ + c_t δ̇) / N - b_m θ̇_m       (rotor, motor side)
-        δ = θ_m / N - q                                       (eq. 5)
+        J_m θ̈_m = τ_m - r (K_s δ + c_t δ̇) - k_ke θ_m - b_m θ̇_m  (rotor, motor side)
+        δ = r θ_m - q,   r = 1/N + ke′(θ_0)                   (eq. 5 with the kinematic error)
+
+    (plus, with a kinematic error, ``c_t ke″(θ_0) θ̇_0`` in ∂τ/∂θ_m: δ̇'s own curvature term)
 
     ``M_ii`` is the diagonal element of the chain's mass matrix at the operating angles (the
     module's own link and everything outboard of it, about its axis), ``k_q = ∂(M_ii q̈_0 +
@@ -19,16 +21,30 @@ plant (continuous, then zero-order hold over ``T``)
     gradients, the other modules at their references), ``K_s = dτ/dδ`` the local slope of
     eq. 13 at the operating transmitted torque τ_0 (:meth:`hdforce.harmonic_drive.Compliance.
     stiffness`: it varies along the task), ``c_t`` the drive's structural damping, ``b_m`` the
-    rotor's viscous friction plus the slope of its Coulomb term. These come from the *nominal*
+    rotor's viscous friction plus the slope of its Coulomb term, ``ke′`` and ``k_ke = τ_0
+    ke″(θ_0)`` from the slope and curvature of the drive's kinematic error at the operating
+    motor angle θ_0 (0 on a data sheet; a calibrated module is told its unit's, and the law's
+    estimate subtracts it, so a plant without it would show the law a phantom stiffness
+    ``K_s N ke′`` of the link's rigid motion). These come from the *nominal*
     parameters by default (``source="nominal"``): the loop the controllers were designed for,
     the model they are told, and the one in which the torque estimate is exact; the nominal
     drive has no damping (``c_t = 0``: the controllers are told none). ``source="plant"``
     uses the configuration's true parameters instead (softer flexspline, heavier links, drive
-    damping and internal friction; hysteresis and kinematic error left out), a robustness
-    check of the same law against the plant it actually drives. ``"plant_micro"`` and
+    damping and internal friction; hysteresis left out), a robustness check of the same law
+    against the plant it actually drives. Every source carries the kinematic error the module
+    was *told* (``nominal.<joint>.harmonic_drive``), the plant's remainder is left out: it is
+    a periodic function of the motor angle that the task sweeps at a few hertz (config a:
+    the 2x harmonic at 6 Hz for 1 rad/s of link), faster than the slow modes a frozen-time
+    stiffness ``K_s N ke′`` would move (0.2-0.3 Hz), so in the loop it is the disturbance
+    the estimate's error counts, not a stiffness. (Taken as one, frozen at each point, the
+    data sheet's loop on config a's plant would read 1.0022 at some points.)
+    ``"plant_micro"`` and
     ``"nominal_micro"`` are the same with the drive stiffened by its hysteresis element,
     ``K_s + σ_h`` (:func:`hysteresis_stiffness`): the drive vibrating within its hysteresis
-    loop (docs/stability.md, "Micro-motion").
+    loop (docs/stability.md, "Micro-motion"). A calibrated law's own element is linearized
+    the same way (:data:`ElementView`): held at saturation, its torque constant, against the
+    ``nominal`` and ``plant`` plants, and at the centre of its loop, the spring ``σ_h`` on
+    its input, against the ``*_micro`` ones.
     The constraint torque τ_c is an exogenous input (``link="free"``): the module's decentralized
     view, in which everything the other modules and the surface do is a disturbance.
     ``link="locked"`` is the other limit, a link that a stiff constraint holds still (the other
@@ -42,11 +58,12 @@ timing
 law
     :meth:`hdforce.control_law.JointModuleLaw.update` itself, linearized by central finite
     differences on deep copies: its state ``s = [x_c (n_c), ∫e, z_τ, x̂_link, v̂_link,
-    x̂_motor, v̂_motor, τ_m,prev, d̂_link, a_link]`` (the LMI controller of eqs. 45/57-60 from
-    :func:`hdforce.controller_gains.gains_for`, the position integral, the force integral,
-    both velocity observers of :mod:`hdforce.velocity_observer`, the previous command that
-    eq. 14 uses in ``command`` mode, a model link observer's unmodelled acceleration and the
-    link acceleration it is fed) and its inputs ``y = [θ_m, q]`` (plus ``[θ̇_m, q̇]`` when
+    x̂_motor, v̂_motor, τ_m,prev, d̂_link, a_link(, h..)]`` (the LMI controller of eqs.
+    45/57-60 from :func:`hdforce.controller_gains.gains_for`, the position integral, the force
+    integral, both velocity observers of :mod:`hdforce.velocity_observer`, the previous command
+    that eq. 14 uses in ``command`` mode, a model link observer's unmodelled acceleration and
+    the link acceleration it is fed, and a calibrated module's hysteresis-element input filter)
+    and its inputs ``y = [θ_m, q]`` (plus ``[θ̇_m, q̇]`` when
     the encoders publish velocities: the ideal configurations), giving
     ``s_k+1 = A_L s_k + B_L y_k``, ``u_k = C_L s_k + D_L y_k`` with the nominal model, the
     estimate of eq. 14, the feedforwards, the inner transmission loop (torque_gain, damping)
@@ -55,8 +72,8 @@ law
 Held fixed: the RBF weights and ω̂ (frozen at their reset values, zero: the adaptation is
 slow against the loop and is not part of the linear loop), time (each point is a frozen-time
 LTI loop: the task moves at 1 rad/s, the loop's modes are 1-100 Hz), the saturation (checked
-inactive at each point: an error otherwise), a calibrated hysteresis element's state (none
-in the shipped configurations).
+inactive at each point: an error otherwise), and a calibrated module's hysteresis element, as
+above (its input filter, :class:`hdforce.estimator.HysteresisInput`, is part of the state).
 
 Hidden modes. Some modes of the linearized loop have an eigenvector with no plant part and no
 command: the plant and the command never see them, whatever the gain or the delay on the
@@ -99,7 +116,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from hdforce.baseline import FreeSpaceBaseline
-from hdforce.config import Config, ModuleParams, RobotParams
+from hdforce.config import Config, KinematicHarmonic, ModuleParams, RobotParams
 from hdforce.constraints import make_constraint
 from hdforce.control_law import JointModuleLaw, ModuleSample
 from hdforce.dynamics import ChainDynamics
@@ -111,6 +128,10 @@ from hdforce.velocity_observer import ModelVelocityObserver
 FloatArray = NDArray[np.float64]
 Source = Literal["nominal", "plant", "nominal_micro", "plant_micro"]
 LinkModel = Literal["free", "locked"]
+#: How a calibrated module's hysteresis element enters the law's linearization: ``held``
+#: (saturated, its torque constant: the large motions of the task) or ``micro`` (at the centre
+#: of its loop, a spring σ_h on its input: the drive vibrating within its hysteresis).
+ElementView = Literal["held", "micro"]
 
 #: Relative size of the plant + command part of an eigenvector below which a mode is hidden.
 HIDDEN_TOLERANCE = 1e-6
@@ -122,6 +143,8 @@ DELAY_SEARCH_MAX = 200
 #: (the controller-state step is used for every x_c entry) and of its inputs.
 _STATE_STEPS = (1e-7, 1e-8, 1e-6, 1e-7, 1e-6, 1e-5, 1e-4, 1e-6, 1e-3, 1e-3)
 _INPUT_STEPS = (1e-5, 1e-7, 1e-4, 1e-6)          # θ_m, q, θ̇_m, q̇
+#: ... and of a hysteresis element's input filter (HysteresisInput.state), by kind.
+_HYSTERESIS_STEPS = {"link_tracker": (1e-7, 1e-6), "deflection_lowpass": (1e-7,)}
 _PLANT_SCALES = (1e-7, 1e-6, 1e-5, 1e-4)         # q, q̇, θ_m, θ̇_m
 _COMMAND_SCALE = 1e-6
 
@@ -169,6 +192,15 @@ class ModulePlant:
         c_t on the deflection rate (N·m·s/rad, link side).
     gear_ratio : float
         N.
+    kinematic_slope : float
+        κ = ke′(θ_0), the slope of the drive's kinematic error at the operating motor angle
+        (link rad per motor rad; 0 without a kinematic error): the deflection is
+        ``δ = (1/N + κ) θ_m - q`` and the rotor feels ``(1/N + κ) τ``.
+    kinematic_curvature : float
+        ke″(θ_0) (link rad per motor rad²): the rotor's reaction ``(1/N + ke′(θ_m)) τ`` and
+        the deflection rate ``(1/N + ke′(θ_m)) θ̇_m - q̇`` also change with θ_m.
+    torque, motor_velocity : float
+        τ_0 (N·m, link side) and θ̇_0 (rad/s) at the point, which those terms multiply.
     """
 
     inertia: float
@@ -179,6 +211,15 @@ class ModulePlant:
     drive_stiffness: float
     drive_damping: float
     gear_ratio: float
+    kinematic_slope: float = 0.0
+    kinematic_curvature: float = 0.0
+    torque: float = 0.0
+    motor_velocity: float = 0.0
+
+    @property
+    def motor_ratio(self) -> float:
+        """``1/N + κ``: link-side deflection per motor radian at the point (rad/rad)."""
+        return 1.0 / self.gear_ratio + self.kinematic_slope
 
 
 @dataclass(frozen=True)
@@ -199,6 +240,10 @@ class OperatingPoint:
         δ_0 of eq. 13 at τ_0 (rad).
     plant : ModulePlant
         The linear plant parameters there.
+    motor_angle, motor_velocity : float
+        θ_0 (rad) and θ̇_0 (rad/s), motor side: the rotor angle at which the deflection is
+        δ_0, ``θ_0 / N + ke(θ_0) - q_0 = δ_0`` (``θ_0 = N (q_0 + δ_0)`` without a kinematic
+        error), and ``θ̇_0 = q̇_0 / (1/N + κ)``.
     """
 
     t: float
@@ -209,6 +254,8 @@ class OperatingPoint:
     tau_d: float
     deflection: float
     plant: ModulePlant
+    motor_angle: float
+    motor_velocity: float
 
 
 @dataclass(frozen=True)
@@ -491,6 +538,48 @@ def drive_stiffness(mod: ModuleParams, tau: float, source: Source) -> float:
     return Compliance(mod.harmonic_drive, mod.gear_ratio).stiffness(tau)
 
 
+def kinematic_error(harmonics: Sequence[KinematicHarmonic], theta: float
+                    ) -> tuple[float, float, float]:
+    """(ke(θ), ke′(θ), ke″(θ)) of ``ke(θ) = Σ a_h sin(h θ + p_h)`` at motor angle ``θ``
+    (rad): link rad, link rad per motor rad, link rad per motor rad²."""
+    ke = dke = ddke = 0.0
+    for h in harmonics:
+        arg = h.order * theta + h.phase
+        ke += h.amplitude * math.sin(arg)
+        dke += h.amplitude * h.order * math.cos(arg)
+        ddke -= h.amplitude * h.order * h.order * math.sin(arg)
+    return ke, dke, ddke
+
+
+def motor_angle_at(harmonics: Sequence[KinematicHarmonic], gear_ratio: float,
+                   link_side: float) -> tuple[float, float, float]:
+    """The motor angle θ (rad) with ``θ / N + ke(θ) = link_side`` (rad), and ke′, ke″ there.
+
+    Newton's method from ``N · link_side``; the map is monotonic while ``|ke′| < 1/N``
+    (a kinematic error of 1 arcmin at order 2 is 2·10⁻⁴ against 1/N = 10⁻²).
+
+    Raises
+    ------
+    ValueError
+        When ``|ke′|`` reaches ``1/N`` (the drive would not be monotonic) or Newton does not
+        converge.
+    """
+    inv_n = 1.0 / gear_ratio
+    theta = gear_ratio * link_side
+    for _ in range(50):
+        ke, dke, _ = kinematic_error(harmonics, theta)
+        slope = inv_n + dke
+        if not slope > 0.0:
+            raise ValueError(f"the kinematic error's slope ({dke:.3g}) reaches -1/N at motor "
+                             f"angle {theta:.6g} rad: the drive is not monotonic")
+        step = (theta * inv_n + ke - link_side) / slope
+        theta -= step
+        if abs(step) <= 1e-12 * max(1.0, abs(theta)):
+            _, dke, ddke = kinematic_error(harmonics, theta)
+            return theta, dke, ddke
+    raise ValueError(f"no motor angle found for the link-side angle {link_side:.6g} rad")
+
+
 def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
                     source: Source = "nominal", force_control: bool = True) -> OperatingPoint:
     """Module ``joint``'s operating point at the reference ``ref`` (see the module doc).
@@ -524,9 +613,14 @@ def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
     c_q = (_link_force(dyn, mod, i, ref, q0, qd0 + h, qdd0)[1]
            - _link_force(dyn, mod, i, ref, q0, qd0 - h, qdd0)[1]) / (2.0 * h)
     N = mod.gear_ratio
+    nom = config.nominal.module(joint)
+    delta0 = Compliance(nom.harmonic_drive, nom.gear_ratio).deflection(tau0)
+    # The kinematic error the module was told, for every source (see the module doc).
+    theta0, kappa, curvature = motor_angle_at(nom.harmonic_drive.kinematic_error, N,
+                                              q0 + delta0)
+    w0 = qd0 / (1.0 / N + kappa)
     fr = mod.friction
     S = fr.coulomb_velocity_scale * N
-    w0 = N * qd0
     b_m = fr.motor_viscous + fr.motor_coulomb / S * _sech2(w0 / S)
     c_t = 0.0
     if _base(source) == "plant":
@@ -538,11 +632,11 @@ def operating_point(config: Config, joint: str, ref: ReferencePoint, *,
         K_s += hysteresis_stiffness(mod, source)
     plant = ModulePlant(inertia=M_ii, link_stiffness=k_q, link_damping=c_q,
                         rotor_inertia=mod.rotor_inertia, rotor_damping=b_m,
-                        drive_stiffness=K_s, drive_damping=c_t, gear_ratio=N)
-    nom = config.nominal.module(joint)
-    delta0 = Compliance(nom.harmonic_drive, nom.gear_ratio).deflection(tau0)
+                        drive_stiffness=K_s, drive_damping=c_t, gear_ratio=N,
+                        kinematic_slope=kappa, kinematic_curvature=curvature, torque=tau0,
+                        motor_velocity=w0)
     return OperatingPoint(t=float(ref.t), q=q0, qdot=qd0, qddot=qdd0, tau=tau0, tau_d=tau_d,
-                          deflection=delta0, plant=plant)
+                          deflection=delta0, plant=plant, motor_angle=theta0, motor_velocity=w0)
 
 
 def continuous_plant(p: ModulePlant, link: LinkModel = "free"
@@ -559,20 +653,25 @@ def continuous_plant(p: ModulePlant, link: LinkModel = "free"
     C : ndarray, shape (4, n)
         Outputs ``[θ_m, q, θ̇_m, q̇]`` (the encoders' angles, then their velocities).
     """
-    N = p.gear_ratio
+    r = p.motor_ratio
     K = p.drive_stiffness
     c = p.drive_damping
     J = p.rotor_inertia
+    # ∂τ_t/∂θ_m and the rotor's ∂(r(θ_m) τ_t)/∂θ_m, with the kinematic error's curvature
+    dtau_dtheta = K * r + c * p.kinematic_curvature * p.motor_velocity
+    rotor_stiffness = p.kinematic_curvature * p.torque + r * dtau_dtheta
     if link == "free":
-        # τ_t = K (θ/N - q) + c (θ̇/N - q̇)  (eq. 13 linearized, plus the drive's damping)
-        tq = np.array([-K, -c, K / N, c / N])
+        # τ_t = K (r θ - q) + c (r θ̇ - q̇), r = 1/N + κ  (eq. 13 linearized, the kinematic
+        # error's slope κ and the drive's damping); the rotor feels r τ_t
+        tq = np.array([-K, -c, dtau_dtheta, c * r])
         A = np.zeros((4, 4))
         A[0, 1] = 1.0
         A[2, 3] = 1.0
         A[1] = tq / p.inertia
         A[1, 0] -= p.link_stiffness / p.inertia
         A[1, 1] -= p.link_damping / p.inertia
-        A[3] = -tq / (N * J)
+        A[3] = -tq * r / J
+        A[3, 2] = -rotor_stiffness / J
         A[3, 3] -= p.rotor_damping / J
         B = np.zeros((4, 1))
         B[3, 0] = 1.0 / J
@@ -582,7 +681,7 @@ def continuous_plant(p: ModulePlant, link: LinkModel = "free"
     if link != "locked":
         raise ValueError(f"link must be 'free' or 'locked', got {link!r}")
     A = np.array([[0.0, 1.0],
-                  [-K / (N * N * J), -(c / (N * N) + p.rotor_damping) / J]])
+                  [-rotor_stiffness / J, -(c * r * r + p.rotor_damping) / J]])
     B = np.array([[0.0], [1.0 / J]])
     C = np.zeros((4, 2))
     C[0, 0] = C[2, 1] = 1.0
@@ -636,14 +735,17 @@ def free_space_baseline(config: Config, duration: float, step: float = 0.01
 
 
 def law_state(law: JointModuleLaw) -> FloatArray:
-    """The law's linearized state ``[x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev, d̂_l, a_l]``
-    (d̂_l: a ``torque`` link observer's unmodelled acceleration, 0 for a tracking observer;
-    a_l: the link acceleration the law holds for that observer's next prediction)."""
+    """The law's linearized state ``[x_c.., ∫e, z_τ, x̂_l, v̂_l, x̂_m, v̂_m, τ_prev, d̂_l, a_l
+    (, h..)]`` (d̂_l: a ``torque`` link observer's unmodelled acceleration, 0 for a tracking
+    observer; a_l: the link acceleration the law holds for that observer's next prediction;
+    h: a calibrated module's hysteresis-element input filter, :attr:`hdforce.estimator.
+    HysteresisInput.state`: its tracker's (q̂, q̂̇) or its low-pass's output)."""
     lo, mo = law.link_observer, law.motor_observer
+    hys = law.estimator.hysteresis_input
     return np.array([*law.x_c.tolist(), law.e_int, law.z_tau, lo.angle, lo.velocity,
                      mo.angle, mo.velocity, law.last_motor_torque,
                      lo.disturbance if isinstance(lo, ModelVelocityObserver) else 0.0,
-                     law.link_accel])
+                     law.link_accel, *(hys.state if hys is not None else ())])
 
 
 def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
@@ -663,11 +765,16 @@ def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
     if isinstance(lo, ModelVelocityObserver):
         lo.disturbance = float(s[nc + 7])
     law.link_accel = float(s[nc + 8])
+    hys = law.estimator.hysteresis_input
+    if hys is not None:
+        hys.set_state(tuple(float(v) for v in s[nc + 9:]))
 
 
 def law_steps(law: JointModuleLaw) -> FloatArray:
     """The finite-difference steps of :func:`law_state`'s entries (its natural scales)."""
-    return np.array([_STATE_STEPS[0]] * law.nc + list(_STATE_STEPS[1:]))
+    hys = law.estimator.hysteresis_input
+    extra = [] if hys is None else list(_HYSTERESIS_STEPS[hys.kind])
+    return np.array([_STATE_STEPS[0]] * law.nc + list(_STATE_STEPS[1:]) + extra)
 
 
 def _frozen(*args: object) -> None:
@@ -696,12 +803,13 @@ def _sample(t: float, y: FloatArray) -> ModuleSample:
 
 
 def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline | None,
-           op: OperatingPoint, ref_warm: TaskReference | None = None
+           op: OperatingPoint, ref_warm: TaskReference | None = None,
+           element: ElementView = "held"
            ) -> tuple[JointModuleLaw, FloatArray, FloatArray]:
     """A law placed at the operating point: (law, state s_0, input y_0).
 
     The observers hold the state that predicts the operating angles exactly
-    (``x̂ = q_0 - T q̇_0``, ``v̂ = q̇_0``, likewise the motor at ``θ_0 = N (q_0 + δ_0)``), the
+    (``x̂ = q_0 - T q̇_0``, ``v̂ = q̇_0``, likewise the motor at the point's ``θ_0``, ``θ̇_0``), the
     controller and the integrals are zero, τ_prev is the law's own command there, and the
     RBF compensator no longer adapts (its weights stay at their reset values).
 
@@ -716,15 +824,19 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
     law.rbf.adapt = _frozen      # type: ignore[method-assign,assignment]  # weights held
     if ref_warm is not None:
         law.reference = copy.deepcopy(ref_warm)
-    N = config.nominal.module(joint).gear_ratio
-    theta0 = N * (op.q + op.deflection)
-    w0 = N * op.qdot
+    theta0 = op.motor_angle
+    w0 = op.motor_velocity
     nc = law.nc
-    s0 = np.zeros(nc + 9)
+    hys = law.estimator.hysteresis_input
+    s0 = np.zeros(law_state(law).size)
     s0[nc + 2] = op.q - dt * op.qdot
     s0[nc + 3] = op.qdot
     s0[nc + 4] = theta0 - dt * w0
     s0[nc + 5] = w0
+    if hys is not None:      # the element's input filter, settled on the operating angles
+        s0[nc + 9:] = ((op.q - dt * op.qdot, op.qdot) if hys.kind == "link_tracker"
+                       else (theta0 / op.plant.gear_ratio - op.q,))
+    law.estimator.set_element_state(math.nan, 0.0)   # held: the next sample only starts it
     velocities = config.plant.module(joint).encoders.publish_velocity
     y0 = np.array([theta0, op.q, w0, op.qdot] if velocities else [theta0, op.q])
     for _ in range(3):       # τ_prev = the command itself (matters in "command" mode only)
@@ -741,6 +853,10 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
         raise ValueError(f"{joint}: at t = {op.t:g} s the motor command "
                          f"({cmd.motor_torque:.4g} N·m) saturates or the torque estimate is "
                          f"flagged: the loop is not linear there")
+    if hys is not None and element == "micro":
+        # The element at the centre of its loop, about the operating input: the spring
+        # z = σ_h (x - x_0) it is for small motions.
+        law.estimator.small_motion_element(trial.estimator.element_state[0])
     set_law_state(law, s0)
     return law, s0, y0
 
@@ -946,12 +1062,18 @@ VARIANTS: tuple[Variant, ...] = (("nominal", "free"), ("nominal", "locked"), ("p
 
 def _linearized_law(config: Config, joint: str, gains: Gains,
                     baseline: FreeSpaceBaseline | None, ref: ReferencePoint,
-                    warm: TaskReference, constrained: bool
+                    warm: TaskReference, constrained: bool, element: ElementView = "held"
                     ) -> tuple[StateSpace, OperatingPoint, FloatArray, bool]:
     op = operating_point(config, joint, ref, source="nominal", force_control=constrained)
-    law, s0, y0 = law_at(config, joint, gains, baseline, op, warm)
+    law, s0, y0 = law_at(config, joint, gains, baseline, op, warm, element)
     L = linearize_law(law, s0, y0, ref.t, config.simulation.control_period)
     return L, op, law_steps(law), y0.size == 4
+
+
+def element_view(source: Source) -> ElementView:
+    """How the law's hysteresis element is linearized for a source (:data:`ElementView`):
+    ``micro`` for the micro-motion checks, whose plant is stiffened by its element too."""
+    return "micro" if _micro(source) else "held"
 
 
 def linearize(config: Config, joint: str, gains: Gains, t: float, *,
@@ -969,7 +1091,7 @@ def linearize(config: Config, joint: str, gains: Gains, t: float, *,
     baseline = free_space_baseline(config, t + 1.0) if constrained else None
     ((ref, warm),) = references(config, [t])
     L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
-                                               constrained)
+                                               constrained, element_view(source))
     op_v = op if source == "nominal" else operating_point(
         config, joint, ref, source=source, force_control=constrained)
     P = discrete_plant(op_v.plant, config.simulation.control_period, link, velocities)
@@ -1012,10 +1134,17 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
             and not (_micro(v[0]) and hysteresis_stiffness(
                 _robot(config, v[0]).module(joint), v[0]) == 0.0)]
     points: dict[Variant, list[PointStability]] = {v: [] for v in todo}
+    # A module told no hysteresis element linearizes to the same law either way.
+    told_element = config.nominal.module(joint).harmonic_drive.hysteresis.torque > 0.0
+
+    def view(source: Source) -> ElementView:
+        return element_view(source) if told_element else "held"
+
     for ref, warm in walked:
-        L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
-                                                   constrained)
+        laws = {v: _linearized_law(config, joint, gains, baseline, ref, warm, constrained, v)
+                for v in sorted({view(src) for src, _ in todo})}
         for source, link in todo:
+            L, op, steps, velocities = laws[view(source)]
             op_v = op if source == "nominal" else operating_point(
                 config, joint, ref, source=source, force_control=constrained)
             P = discrete_plant(op_v.plant, dt, link, velocities)
