@@ -145,8 +145,14 @@ def test_identifies_the_plant_stiffness_and_kinematic_error(told_25_percent_stif
             # same harmonic in phase (mod 2π)
             dphi = math.remainder(got[h.order]["phase"] - h.phase, 2 * math.pi)
             assert abs(dphi) < 0.15
-        # the hysteresis element is identified (the plant has one)
-        assert fit.values.get("hysteresis_torque", 0.0) > 0.1
+        # the hysteresis element is the plant's: the fit compares the element smoothed like
+        # the torque it is part of (unsmoothed, joint1's came out 0.70 N·m / 3.5·10⁴ N·m/rad,
+        # its minor loops in the drive's vibration taken for a softer element)
+        hys = plant.transmission.hysteresis
+        assert abs(fit.values["hysteresis_torque"] - hys.torque) < 0.10 * hys.torque, (
+            j, fit.values["hysteresis_torque"])
+        assert abs(fit.values["hysteresis_stiffness"] - hys.stiffness) < 0.15 * hys.stiffness, (
+            j, fit.values["hysteresis_stiffness"])
 
 
 def test_calibration_file_round_trip_and_overlay(told_25_percent_stiff, tmp_path: Path) -> None:

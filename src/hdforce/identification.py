@@ -377,8 +377,9 @@ class _Model:
     """The residual of one module's drive model over free parameters ``names``."""
 
     def __init__(self, sig: _Signals, module: ModuleParams, names: list[str],
-                 fixed: dict[str, float], harmonics: tuple[int, ...]) -> None:
+                 fixed: dict[str, float], harmonics: tuple[int, ...], window: int) -> None:
         self.sig = sig
+        self.window = window
         self.N = module.gear_ratio
         self.J = module.rotor_inertia
         self.names = names
@@ -412,8 +413,12 @@ class _Model:
             x = s.delta_smooth + ke
             z = np.empty_like(x)
             for seg in s.segments():
-                z[seg] = dahl_response(x[seg], p["hysteresis_torque"],
-                                       abs(p["hysteresis_stiffness"]))
+                # smoothed like the torque and the deflection it is compared with: the
+                # element follows the drive's vibration (its minor loops), which the
+                # smoothed signals do not carry
+                z[seg] = savgol_filter(dahl_response(x[seg], p["hysteresis_torque"],
+                                                     abs(p["hysteresis_stiffness"])),
+                                       self.window, 3)
         else:
             z = np.zeros_like(tau)
         delta = s.delta_meas + ke
@@ -564,7 +569,7 @@ def identify_drive(rec: ModuleRecording | Sequence[ModuleRecording], module: Mod
     start = dict(x0)
     for npass in range(len(x0) + 1):
         names = list(x0)
-        model = _Model(sig, module, names, held, harmonics)
+        model = _Model(sig, module, names, held, harmonics, opts.window)
         values, errors, s = _solve(model, x0, _scales(module, names))
         if npass:
             # also from the first guesses: the last fit may have left the remaining
@@ -682,7 +687,7 @@ def fit_curves(rec: ModuleRecording | Sequence[ModuleRecording], module: ModuleP
     opts = options or IdentificationOptions()
     sig = _signals(rec, module, opts)
     names = list(fit.values)
-    model = _Model(sig, module, names, dict(fit.held), opts.harmonics)
+    model = _Model(sig, module, names, dict(fit.held), opts.harmonics, opts.window)
     p = model.params(np.array([fit.values[n] for n in names]))
     delta, tau, z = model.torque(p)
     law = Compliance(replace(module.harmonic_drive, K_fo=p["K_fo"], C_f=p["C_f"],
