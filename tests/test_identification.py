@@ -329,22 +329,38 @@ def test_the_element_state_round_trips_and_its_small_motion_spring(kind: str) ->
         assert b.estimate(theta[k], q[k]).tau == a.estimate(theta[k], q[k]).tau
     with pytest.raises(ValueError, match="state values"):
         b.hysteresis_input.set_state((0.0, 0.0, 0.0))
-    # the small-motion spring, against the exact step from the centre of the loop
-    centre_in = a.hysteresis_input.state
-    x_last, _ = a.element_state
+    # a fresh filter's state (NaN) written back leaves the filter to start on the next sample
+    c = TorqueEstimator(cal, params, period)
+    assert c.hysteresis_input is not None
+    c.hysteresis_input.set_state(TorqueEstimator(cal, params, period)
+                                 .hysteresis_input.state)   # type: ignore[union-attr]
+    fresh = TorqueEstimator(cal, params, period)
+    for k in range(50):
+        assert c.estimate(theta[k], q[k]).tau == fresh.estimate(theta[k], q[k]).tau
+    # the small-motion spring against the exact step from the centre of the loop: the filter
+    # held on (θ0, q0) at rest, then the motor moved by N h (h link-side); the input moves by
+    # h through the tracker (q unchanged, no residual) or by (1 - α) h through the low-pass
+    N = mod.gear_ratio
+    theta0, h = 1.0, 1e-7
+    q0 = theta0 / N - 1e-4
+    held = (q0, 0.0) if kind == "link_tracker" else (theta0 / N - q0,)
+    dx = h if kind == "link_tracker" else (1.0 - math.exp(
+        -2.0 * math.pi * params.hysteresis_filter_hz * period)) * h
+    centre = theta0 / N - q0
     exact = TorqueEstimator(cal, params, period)
     spring = TorqueEstimator(cal, params, period)
     for est in (exact, spring):
-        est.hysteresis_input.set_state(centre_in)          # type: ignore[union-attr]
-    exact.set_element_state(x_last, 0.0)
-    spring.small_motion_element(x_last)
+        est.hysteresis_input.set_state(held)          # type: ignore[union-attr]
+    exact.set_element_state(centre, 0.0)
+    spring.small_motion_element(centre)
     bare = TorqueEstimator(mod, params)
-    motor, link = theta[399] + 1e-6, q[399]
-    got = spring.estimate(motor, link).tau - bare.estimate(motor, link).tau
-    step = exact.estimate(motor, link).tau - bare.estimate(motor, link).tau
-    x_now, _ = exact.element_state
-    assert got == pytest.approx(3e4 * (x_now - x_last), rel=1e-9)
-    assert step == pytest.approx(got, rel=3e4 * abs(x_now - x_last) / 0.6)
+    m1 = theta0 + N * h
+    got = spring.estimate(m1, q0).tau - bare.estimate(m1, q0).tau
+    step = exact.estimate(m1, q0).tau - bare.estimate(m1, q0).tau
+    assert got == pytest.approx(3e4 * dx, rel=1e-6)
+    # the exact step is 0.6 (1 - exp(-3e4 dx / 0.6)): below the spring by σ dx / (2 τ_h)
+    assert step == pytest.approx(0.6 * (1.0 - math.exp(-3e4 * dx / 0.6)), rel=1e-6)
+    assert 0.0 < (got - step) / got < 3e4 * dx / 0.6
     spring.reset()
     fresh = TorqueEstimator(cal, params, period)
     for k in range(400):

@@ -474,14 +474,19 @@ def test_kinematic_error_enters_the_plant_like_the_nonlinear_drive(
                        kinematic_slope=kappa, kinematic_curvature=curvature, torque=tau0,
                        motor_velocity=w0)
     A, _, _ = ls.continuous_plant(p)
-    np.testing.assert_allclose(A, jac, rtol=1e-6, atol=1e-6 * np.abs(jac).max())
+    np.testing.assert_allclose(A, jac, rtol=1e-7, atol=1e-9)
     A_locked, _, _ = ls.continuous_plant(p, "locked")
-    np.testing.assert_allclose(A_locked, jac[2:, 2:], rtol=1e-6,
-                               atol=1e-6 * np.abs(jac[3]).max())
+    np.testing.assert_allclose(A_locked, jac[2:, 2:], rtol=1e-7, atol=1e-9)
+    # the curvature terms on their own (each well above the tolerance): c ke″ θ̇_0 in ∂τ/∂θ_m,
+    # and τ_0 ke″ in the rotor's ∂(r τ)/∂θ_m
+    r = 1.0 / N + kappa
+    assert M * A[1, 2] - K * r == pytest.approx(c * curvature * w0, rel=1e-6)
+    assert -J * A[3, 2] - r * M * A[1, 2] == pytest.approx(tau0 * curvature, rel=1e-6)
+    assert abs(c * curvature * w0) > 1e-4 * K * r and abs(tau0 * curvature) > 1e-6
 
 
 def test_a_module_told_its_kinematic_error_is_checked_with_it(
-        config_a: tuple[Config, Gains]) -> None:
+        config_a: tuple[Config, Gains], monkeypatch: pytest.MonkeyPatch) -> None:
     """A calibrated module's estimate subtracts ke(θ_m), so the check's plant must carry it:
     told the plant's kinematic error, config a's loop is what it is without one (to 10⁻³);
     with the plant built as if the drive had none (ke′ = ke″ = 0), the law sees a phantom
@@ -505,12 +510,9 @@ def test_a_module_told_its_kinematic_error_is_checked_with_it(
     assert op.motor_angle / N + ke0 - op.q == pytest.approx(op.deflection, abs=1e-13)
     assert op.plant.kinematic_slope != 0.0
     real = ls.motor_angle_at
-    try:
-        ls.motor_angle_at = lambda h, n, x: (real(h, n, x)[0], 0.0, 0.0)  # type: ignore
-        without = ls.analyze_module(told, "joint2", g, variants=[("nominal", "free")],
-                                    times=times, margins=False)[("nominal", "free")]
-    finally:
-        ls.motor_angle_at = real
+    monkeypatch.setattr(ls, "motor_angle_at", lambda h, n, x: (real(h, n, x)[0], 0.0, 0.0))
+    without = ls.analyze_module(told, "joint2", g, variants=[("nominal", "free")],
+                                times=times, margins=False)[("nominal", "free")]
     assert not without.stable
 
 

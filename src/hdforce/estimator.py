@@ -134,10 +134,14 @@ class HysteresisInput:
         return (self._y,)
 
     def set_state(self, values: tuple[float, ...]) -> None:
-        """Write a :attr:`state` back (a linearization places and perturbs the filter)."""
+        """Write a :attr:`state` back (a linearization places and perturbs the filter); a NaN
+        in it leaves the filter reset, so that the next sample starts it."""
         if len(values) != len(self.state):
             raise ValueError(f"{self.kind} has {len(self.state)} state values, got "
                              f"{len(values)}")
+        if any(math.isnan(v) for v in values):
+            self.reset()
+            return
         if self.kind == "link_tracker":
             self._tracker.initialized = True
             self._tracker.angle, self._tracker.velocity = (float(v) for v in values)
@@ -282,7 +286,8 @@ class TorqueEstimator:
         """For a linearization only: the element becomes the spring it is for small motions
         about the centre of its loop, ``z = σ_h (x - centre)`` (N·m, x and ``centre`` in rad),
         the exact Dahl step's first order without its curvature (which a finite difference
-        would read as a stiffness error of σ_h |Δx| / (2 τ_h)). :meth:`reset` undoes it."""
+        would read as a relative stiffness error of σ_h |Δx| / (2 τ_h)). :meth:`reset` undoes
+        it."""
         if not self._hys_torque > 0.0:
             raise ValueError("no hysteresis element to linearize")
         self._spring_centre = float(centre)

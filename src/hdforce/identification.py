@@ -27,7 +27,10 @@ parallel and structural damping::
     ż = σ_h (δ̇ - |δ̇| z / τ_h)                       (integrated exactly per sample)
 
 The residual is taken in deflection space, where eq. 13 is closed form:
-``r = δ - δ_law(τ - z - c_t δ̇)`` (scaled by the nominal K_fo, so in N·m).
+``r = δ - δ_law(τ - z - c_t δ̇)`` (scaled by the nominal K_fo, so in N·m). z goes through the
+same Savitzky-Golay smoothing as τ and δ before it is compared with them: the element follows
+the drive's vibration with minor loops that the smoothed signals do not carry (compared
+unsmoothed, the fit took them for a softer, smaller element; docs/calibration.md).
 ``scipy.optimize.least_squares`` fits the parameters of :data:`PARAMETERS`; K_go and C_g are
 held at their nominal values (over the torques a free-space excitation reaches, the wave
 generator's softening cannot be told from the flexspline's K_fo and C_f). Standard errors come

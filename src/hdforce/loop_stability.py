@@ -33,16 +33,19 @@ plant (continuous, then zero-order hold over ``T``)
     damping and internal friction; hysteresis left out), a robustness check of the same law
     against the plant it actually drives. Every source carries the kinematic error the module
     was *told* (``nominal.<joint>.harmonic_drive``), the plant's remainder is left out: it is
-    a periodic function of the motor angle that the task sweeps at a few hertz (config a:
-    the 2x harmonic at 6 Hz for 1 rad/s of link), faster than the slow modes a frozen-time
-    stiffness ``K_s N ke′`` would move (0.2-0.3 Hz), so in the loop it is the disturbance
-    the estimate's error counts, not a stiffness. (Taken as one, frozen at each point, the
-    data sheet's loop on config a's plant would read 1.0022 at some points.)
+    a periodic function of the motor angle that the task sweeps at a few hertz (the 2x
+    harmonic is at 2 N q̇ / 2π: 5.7 Hz for config a's joint2 at its 0.18 rad/s), faster than
+    the slow modes a frozen-time stiffness ``K_s N ke′`` would move (0.2-0.3 Hz), so in the
+    loop it is the disturbance the estimate's error counts, not a stiffness. (Taken as one,
+    frozen at each point, the data sheet's loop on config a's plant would read 1.0022 at some
+    points.) That argument fails where the link is slow: at a velocity reversal, or a link the
+    constraint holds (config b's joint2), an untold kinematic error does act as that
+    stiffness, and this check does not see it.
     ``"plant_micro"`` and
     ``"nominal_micro"`` are the same with the drive stiffened by its hysteresis element,
     ``K_s + σ_h`` (:func:`hysteresis_stiffness`): the drive vibrating within its hysteresis
     loop (docs/stability.md, "Micro-motion"). A calibrated law's own element is linearized
-    the same way (:data:`ElementView`): held at saturation, its torque constant, against the
+    the same way (:data:`ElementView`): held (as when saturated: its torque constant), against the
     ``nominal`` and ``plant`` plants, and at the centre of its loop, the spring ``σ_h`` on
     its input, against the ``*_micro`` ones.
     The constraint torque τ_c is an exogenous input (``link="free"``): the module's decentralized
@@ -80,7 +83,9 @@ command: the plant and the command never see them, whatever the gain or the dela
 command. They are reported (``hidden``) and left out of the spectral radius, which is taken
 over the modes visible in the plant state or the command (test: that part of the eigenvector,
 every state measured in its finite-difference step, is below ``HIDDEN_TOLERANCE`` of the
-whole). In the shipped realistic configurations there are three: z = 1 exactly, because the
+whole). In the shipped realistic configurations there are three (a calibrated module's
+element input filter adds its own one or two in the held view, where the command does not
+read it): z = 1 exactly, because the
 position integral ∫e and the force integral z_τ drive one actuator, so that at rest (plant at
 the operating point, ``e = e_τ = 0``) any split of the command between the two integrals is an
 equilibrium (a redundancy of the law's state, not a motion); and z = 0 twice, τ_prev, which
@@ -808,6 +813,10 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
            ) -> tuple[JointModuleLaw, FloatArray, FloatArray]:
     """A law placed at the operating point: (law, state s_0, input y_0).
 
+    ``element`` (:data:`ElementView`): a calibrated hysteresis element is held (its state
+    reset to z = 0 with no previous input, so that it does not move: only its being constant
+    matters to the linearization), or made the small-motion spring about the operating input
+    (``"micro"``, :meth:`hdforce.estimator.TorqueEstimator.small_motion_element`).
     The observers hold the state that predicts the operating angles exactly
     (``x̂ = q_0 - T q̇_0``, ``v̂ = q̇_0``, likewise the motor at the point's ``θ_0``, ``θ̇_0``), the
     controller and the integrals are zero, τ_prev is the law's own command there, and the
@@ -1105,7 +1114,9 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
                    ) -> dict[Variant, ModuleStability]:
     """The loop of module ``joint`` at ``times`` (default :func:`task_times`: 8 points).
 
-    The law is linearized once per point, at its own (nominal) operating point, and closed
+    The law is linearized once per point and :data:`ElementView` needed (a calibrated
+    module's element: held, and at the centre of its loop for the ``*_micro`` variants), at
+    its own (nominal) operating point, and closed
     with each variant's plant. ``("nominal", "locked")`` is skipped for a module whose
     constraint Jacobian column J_Φ,i is zero at every point (the constraint does not hold it),
     ``("plant", ...)`` when the plant's parameters are the nominal ones (the same loop), a
