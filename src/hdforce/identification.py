@@ -45,7 +45,14 @@ parameter the fit left on a bound goes first; each refit also restarts from the 
 and keeps the lower residual (a bad minimum of one pass is not inherited). K_fo
 is required: when it is not identified, or when the deflection spans less than
 ``MIN_DEFLECTION_COUNTS`` link-encoder counts, :class:`IdentificationError` is raised. The
-kinematic error is fitted only over at least ``MIN_WAVE_GENERATOR_TURNS`` revolutions.
+kinematic error is fitted only over at least ``MIN_WAVE_GENERATOR_TURNS`` revolutions. C_f
+is fitted only where it can show: eq. 9's softening at the data sheet's C_f must bend the
+deflection over the excitation's torques (1st to 99th percentile of N (τ_m - J_m α_m)) by at
+least ``MIN_BEND_COUNTS`` link-encoder counts, ``|τ/K_fo - arctan(C_f τ)/(C_f K_fo)|``. Below
+that its standard error can be small and its value still far off, because other model errors
+take the shape of a slight curvature (a small-torque joint came out at 11 times the plant's
+C_f); a C_f that bends the deflection by less than a few counts over these torques also does
+not matter over them. It is then held at the data sheet's value and reported.
 """
 
 from __future__ import annotations
@@ -73,6 +80,10 @@ MIN_DEFLECTION_COUNTS = 50
 
 #: Fewest wave-generator revolutions over which a kinematic error is fitted.
 MIN_WAVE_GENERATOR_TURNS = 3.0
+
+#: Fewest link-encoder counts by which eq. 9's softening, at the data sheet's C_f, must bend
+#: the deflection over the excitation's torques for C_f to be fitted (else it is held).
+MIN_BEND_COUNTS = 5.0
 
 #: Largest Dahl stroke exponent summed in one vectorized block (keeps exp() finite).
 _BLOCK_EXPONENT = 500.0
@@ -560,6 +571,17 @@ def identify_drive(rec: ModuleRecording | Sequence[ModuleRecording], module: Mod
         raise IdentificationError(
             f"{joint}: the excitation is too weak to identify K_fo: the deflection spans "
             f"{span * 1e6:.3g} µrad (1st to 99th percentile), need {need * 1e6:.3g} µrad")
+    count = 2.0 * math.pi / 2.0 ** bits if bits else MIN_DEFLECTION_SPAN / MIN_DEFLECTION_COUNTS
+    load = module.gear_ratio * (sig.torque_cmd - module.rotor_inertia * sig.alpha)
+    bend = max(_softening_bend(float(t), hd.K_fo, hd.C_f)
+               for t in np.percentile(load, [1.0, 99.0]))
+    if bend < MIN_BEND_COUNTS * count:
+        x0.pop("C_f")
+        held["C_f"] = hd.C_f
+        not_identified["C_f"] = (
+            f"the excitation's torques bend eq. 9 by {bend * 1e6:.3g} µrad at the data sheet's "
+            f"C_f, {bend / count:.2g} link-encoder counts (need {MIN_BEND_COUNTS:g}); held at "
+            f"{hd.C_f:g}")
     turns = float(np.ptp(sig.theta)) / (2.0 * math.pi)
     if harmonics and turns < MIN_WAVE_GENERATOR_TURNS:
         for h in harmonics:
@@ -610,6 +632,14 @@ def identify_drive(rec: ModuleRecording | Sequence[ModuleRecording], module: Mod
     return DriveFit(joint=joint, values=values, std_errors=errors, held=held,
                     not_identified=not_identified, residual_rms=s,
                     torque_rms=float(np.sqrt(np.mean(tau ** 2))), samples=int(tau.size))
+
+
+def _softening_bend(tau: float, K_fo: float, C_f: float) -> float:
+    """How far eq. 9's softening moves the flexspline's deflection at ``tau`` (N·m) from the
+    linear spring's: ``|τ/K_fo - arctan(C_f τ)/(C_f K_fo)|`` (rad)."""
+    if C_f <= 0.0:
+        return 0.0
+    return abs(tau / K_fo - math.atan(C_f * tau) / (C_f * K_fo))
 
 
 def _at_bound(values: Mapping[str, float], module: ModuleParams) -> set[str]:
