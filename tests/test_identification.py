@@ -145,6 +145,15 @@ def test_identifies_the_plant_stiffness_and_kinematic_error(told_25_percent_stif
             # same harmonic in phase (mod 2π)
             dphi = math.remainder(got[h.order]["phase"] - h.phase, 2 * math.pi)
             assert abs(dphi) < 0.15
+        # C_f where the excitation's torques show it (joint1, 1-25 N·m), held and named where
+        # they do not (joint2, 0-7 N·m: eq. 9 bends its deflection by 0.15 link counts)
+        if j == "joint1":
+            assert "C_f" not in fit.not_identified
+            c_f = plant.harmonic_drive.C_f
+            assert abs(fit.values["C_f"] - c_f) < 0.1 * c_f, fit.values["C_f"]
+        else:
+            assert "link-encoder counts" in fit.not_identified["C_f"]
+            assert fit.held["C_f"] == cfg.nominal.module(j).harmonic_drive.C_f  # type: ignore[attr-defined]
         # the hysteresis element is the plant's: the fit compares the element smoothed like
         # the torque it is part of (unsmoothed, joint1's came out 0.70 N·m / 3.5·10⁴ N·m/rad,
         # its minor loops in the drive's vibration taken for a softer element)
