@@ -621,6 +621,12 @@ def test_cli_gains_checks_the_calibrated_loop(tmp_path: Path,
     assert len(radii) == 10, text              # 2 modules x 5 variants
     assert all(r < 1.0 for r in radii), text
     assert "UNSTABLE" not in text
+    # hdforce identify prints the same check of the calibration it wrote
+    from hdforce.identify_cmd import calibrated_loop_lines
+
+    lines = calibrated_loop_lines(cfg, cal)
+    assert "calibrated loop" in lines[0]
+    assert lines[1:] == [ln for ln in text.splitlines() if " loop: " in ln]
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"hdforce_calibration": 1,
                                    "nominal": {"joint3": {"harmonic_drive": {"K_fo": 9.0e3}}}}))

@@ -125,33 +125,13 @@ class _GainsCommand:
 
 
 def _with_loop(config: Config, g: Gains) -> tuple[Gains, list[str]]:
-    """``g`` with its ``loop`` section for ``config`` (:mod:`hdforce.loop_stability`), and
-    the lines to print: one per module and check."""
+    """``g`` with its ``loop`` section for ``config`` (:func:`hdforce.loop_stability.
+    loop_report`), and the lines to print: one per module and check."""
     import dataclasses
 
     from hdforce import loop_stability as ls
 
-    lines: list[str] = []
-    results: dict[str, dict[ls.Variant, ls.ModuleStability]] = {}
-    errors: dict[str, str] = {}
-    times = ls.task_times(config)
-    baseline = ls.free_space_baseline(config, max(times) + 1.0)
-    for joint in config.nominal.names:
-        try:
-            results[joint] = ls.analyze_module(config, joint, g, times=times,
-                                               baseline=baseline)
-        except ValueError as exc:       # saturated or flagged at a point: not linear there
-            errors[joint] = str(exc)
-    section: dict[str, Any] = {"config_fingerprint": config.fingerprint(),
-                               **ls.loop_section(results)}
-    for joint in config.nominal.names:
-        if joint in errors:
-            section[joint] = {"error": errors[joint]}
-            lines.append(f"{joint} loop: not checked: {errors[joint]}")
-            continue
-        for k, ((source, link), r) in enumerate(results[joint].items()):
-            label = joint if k == 0 else f"{joint} ({ls.variant_label(source, link)})"
-            lines.append(f"{label} {r.summary()}")
+    section, lines = ls.loop_report(config, g)
     return dataclasses.replace(g, loop=section), lines
 
 

@@ -1,6 +1,7 @@
 """``hdforce identify``: each module identifies its own harmonic drive (self-calibration).
 
     hdforce identify --config CONFIG --out calibration.yaml [--duration S] [--in-process]
+                     [--no-loop]
     hdforce identify --config CONFIG --bag BAG --out calibration.yaml
 
 Without ``--bag`` it runs an excitation experiment in the graph: lockstep, free space (the
@@ -10,7 +11,10 @@ sweep: 39-52 wave-generator revolutions per module in the default 20 s), records
 ``<out dir>/identify/bag`` and fits. With ``--bag`` it fits a bag that ``hdforce run`` or
 ``hdforce identify`` recorded (lockstep: the encoders and commands of every sample). Each
 module's fit uses that module's own topics only (:mod:`hdforce.identification`). It writes
-``calibration.yaml`` (:mod:`hdforce.calibration`) and one figure per module next to it. Bad
+``calibration.yaml`` (:mod:`hdforce.calibration`) and one figure per module next to it, then
+prints the stability check of the calibrated loop (``hdforce gains --calibration``'s lines;
+``--no-loop`` skips it): in micro-motion a calibrated estimate is stiffer than the data
+sheet's, and its margins are thinner (docs/stability.md, "A calibrated module"). Bad
 input (a bag without a module's topics, a corrupt bag, an excitation too weak for K_fo) is one
 line and exit 2.
 """
@@ -272,6 +276,20 @@ def identify(config: Config, out: Path, *, bag: Path | None = None,
     return doc
 
 
+def calibrated_loop_lines(config: Config, calibration: Path) -> list[str]:
+    """The stability check of the loop ``hdforce run --calibration`` will drive (what
+    ``hdforce gains --calibration`` prints): the calibration overlaid on ``config``, the gains
+    synthesized, each module's checks (:func:`hdforce.loop_stability.loop_report`)."""
+    from hdforce import loop_stability as ls
+    from hdforce.calibration import apply_calibration
+    from hdforce.lmi import synthesize
+
+    calibrated = apply_calibration(config, calibration)
+    _, lines = ls.loop_report(calibrated, synthesize(calibrated.controller.synthesis))
+    return [f"the calibrated loop ({calibration} overlaid; hdforce gains --calibration "
+            f"checks the same):", *lines]
+
+
 class _IdentifyCommand:
     def add_parser(self, subparsers: Any) -> None:
         p = subparsers.add_parser(
@@ -285,6 +303,8 @@ class _IdentifyCommand:
                        help="excitation length (simulation seconds)")
         p.add_argument("--in-process", action="store_true")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
+        p.add_argument("--no-loop", action="store_true",
+                       help="skip the stability check of the calibrated loop")
 
     def run(self, args: argparse.Namespace) -> int:
         check_excitation_duration(args.duration, "--duration")
@@ -294,6 +314,9 @@ class _IdentifyCommand:
             raise BagError(f"{bag}: no such bag")
         identify(config, Path(args.out), bag=bag, duration=args.duration,
                  in_process=args.in_process, progress=not args.quiet)
+        if not args.no_loop:
+            for line in calibrated_loop_lines(config, Path(args.out)):
+                print(line)
         sys.stdout.flush()
         return 0
 

@@ -1176,6 +1176,35 @@ def analyze(config: Config, gains: Gains, *, variants: Sequence[Variant] = VARIA
             for j in config.nominal.names}
 
 
+def loop_report(config: Config, gains: Gains) -> tuple[dict[str, Any], list[str]]:
+    """Every module's checks at :func:`task_times`: the gains file's ``loop`` section
+    (:func:`loop_section`, with the configuration's fingerprint) and the lines ``hdforce
+    gains`` prints, one per module and check. A module whose loop is not linear at a point
+    (saturated or flagged) gets ``{"error": ...}`` and a ``not checked`` line."""
+    lines: list[str] = []
+    results: dict[str, dict[Variant, ModuleStability]] = {}
+    errors: dict[str, str] = {}
+    times = task_times(config)
+    baseline = free_space_baseline(config, max(times) + 1.0)
+    for joint in config.nominal.names:
+        try:
+            results[joint] = analyze_module(config, joint, gains, times=times,
+                                            baseline=baseline)
+        except ValueError as exc:       # saturated or flagged at a point: not linear there
+            errors[joint] = str(exc)
+    section: dict[str, Any] = {"config_fingerprint": config.fingerprint(),
+                               **loop_section(results)}
+    for joint in config.nominal.names:
+        if joint in errors:
+            section[joint] = {"error": errors[joint]}
+            lines.append(f"{joint} loop: not checked: {errors[joint]}")
+            continue
+        for k, ((source, link), r) in enumerate(results[joint].items()):
+            label = joint if k == 0 else f"{joint} ({variant_label(source, link)})"
+            lines.append(f"{label} {r.summary()}")
+    return section, lines
+
+
 def loop_section(results: dict[str, dict[Variant, ModuleStability]]) -> dict[str, Any]:
     """The ``loop`` section of a gains file: per module the figures of the first variant
     (the nominal loop with a free link), and under ``variants`` the others by name
