@@ -26,6 +26,7 @@ from hdforce.config import (
     EstimatorParams,
     HysteresisParams,
     KinematicHarmonic,
+    ModuleParams,
     load_config,
 )
 from hdforce.estimator import HysteresisInput, TorqueEstimator
@@ -277,15 +278,20 @@ def _alpha_beta_reference(y: np.ndarray, bandwidth_hz: float, damping: float,
     return np.concatenate([[y[0]], out[:, 0]])
 
 
+def _told_an_element(kind: str) -> tuple[ModuleParams, ModuleParams, EstimatorParams]:
+    """Config a's nominal joint1, the same told a 0.6 N·m / 3·10⁴ N·m/rad Dahl element, and
+    the estimator's settings with the element's input ``kind``."""
+    mod = load_config(CONFIG_A).nominal.module("joint1")
+    hys = HysteresisParams(torque=0.6, stiffness=3e4)
+    cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, hysteresis=hys))
+    return mod, cal, EstimatorParams(hysteresis_input=kind)
+
+
 @pytest.mark.parametrize("kind", ["link_tracker", "deflection_lowpass"])
 def test_estimator_hysteresis_equals_the_offline_recursion(kind: str) -> None:
     """The online element (its input filter + exact Dahl step) is the offline recursion on
     an independently computed input."""
-    cfg = load_config(CONFIG_A)
-    mod = cfg.nominal.module("joint1")
-    hys = HysteresisParams(torque=0.6, stiffness=3e4)
-    cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, hysteresis=hys))
-    params = EstimatorParams(hysteresis_input=kind)
+    mod, cal, params = _told_an_element(kind)
     period = 1e-3
     est = TorqueEstimator(cal, params, period)
     spring = TorqueEstimator(mod, params)
@@ -318,11 +324,7 @@ def test_the_element_state_round_trips_and_its_small_motion_spring(kind: str) ->
     the element's state, written into a fresh estimator, continue the same estimates; the
     small-motion element is the spring σ_h about its centre, which the exact Dahl step
     approaches for small steps from the centre of its loop; reset undoes it."""
-    cfg = load_config(CONFIG_A)
-    mod = cfg.nominal.module("joint1")
-    hys = HysteresisParams(torque=0.6, stiffness=3e4)
-    cal = replace(mod, harmonic_drive=replace(mod.harmonic_drive, hysteresis=hys))
-    params = EstimatorParams(hysteresis_input=kind)
+    mod, cal, params = _told_an_element(kind)
     period = 1e-3
     a, b = TorqueEstimator(cal, params, period), TorqueEstimator(cal, params, period)
     t = np.arange(400) * period

@@ -565,13 +565,13 @@ def identify_drive(rec: ModuleRecording | Sequence[ModuleRecording], module: Mod
     harmonics = opts.harmonics
     span = float(np.percentile(sig.delta_meas, 99) - np.percentile(sig.delta_meas, 1))
     bits = module.encoders.link_bits
-    need = max(MIN_DEFLECTION_COUNTS * 2.0 * math.pi / 2.0 ** bits if bits else 0.0,
-               MIN_DEFLECTION_SPAN)
+    # one link-encoder count (rad); without quantization, the K_fo span's share of a count
+    count = 2.0 * math.pi / 2.0 ** bits if bits else MIN_DEFLECTION_SPAN / MIN_DEFLECTION_COUNTS
+    need = max(MIN_DEFLECTION_COUNTS * count, MIN_DEFLECTION_SPAN)
     if not span >= need:
         raise IdentificationError(
             f"{joint}: the excitation is too weak to identify K_fo: the deflection spans "
             f"{span * 1e6:.3g} µrad (1st to 99th percentile), need {need * 1e6:.3g} µrad")
-    count = 2.0 * math.pi / 2.0 ** bits if bits else MIN_DEFLECTION_SPAN / MIN_DEFLECTION_COUNTS
     load = module.gear_ratio * (sig.torque_cmd - module.rotor_inertia * sig.alpha)
     bend = max(_softening_bend(float(t), hd.K_fo, hd.C_f)
                for t in np.percentile(load, [1.0, 99.0]))
