@@ -142,8 +142,14 @@ def test_ctrl_c_removes_the_namespaces(setup: dict[str, Any]) -> None:
                 break
         assert prefix.startswith("hdf"), prefix
         time.sleep(3.0)                   # the nodes are starting or running
-        assert leftovers(prefix)
-        assert proc.poll() is None, "the run ended before Ctrl-C"
+        if proc.poll() is not None:       # say why, with the run's own output
+            pytest.fail(f"the run ended before Ctrl-C (exit {proc.returncode}):\n"
+                        f"{proc.stdout.read()}")
+        listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True,
+                                check=False)
+        assert leftovers(prefix), (f"no {prefix}* namespace while the run goes on; `ip netns "
+                                   f"list` exit {listed.returncode}: {listed.stdout!r} "
+                                   f"{listed.stderr!r}")
         proc.send_signal(signal.SIGINT)
         rest = proc.communicate(timeout=120)[0]
     finally:
