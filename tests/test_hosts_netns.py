@@ -141,23 +141,32 @@ def test_ctrl_c_removes_the_namespaces(setup: dict[str, Any]) -> None:
                 prefix = line.split(", ")[1].split("*")[0]
                 break
         assert prefix.startswith("hdf"), prefix
+        # The run prints this line once its namespaces exist.
+        assert leftovers(prefix), f"no {prefix}* namespace after the run printed them"
         time.sleep(3.0)                   # the nodes are starting or running
         if proc.poll() is not None:       # say why, with the run's own output
             pytest.fail(f"the run ended before Ctrl-C (exit {proc.returncode}):\n"
-                        f"{proc.stdout.read()}")
-        listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True,
-                                check=False)
-        assert leftovers(prefix), (f"no {prefix}* namespace while the run goes on; `ip netns "
-                                   f"list` exit {listed.returncode}: {listed.stdout!r} "
-                                   f"{listed.stderr!r}")
+                        f"{proc.stdout.read()}{_run_logs(setup['tmp'] / 'sigint')}")
         proc.send_signal(signal.SIGINT)
         rest = proc.communicate(timeout=120)[0]
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode != 0, rest
+    # It stopped on the Ctrl-C, not on an error of its own (a CI run once found the
+    # namespaces gone 3 s in: this says why, if it happens again).
+    assert proc.returncode != 0 and rest.strip().endswith("interrupted"), (
+        f"exit {proc.returncode}:\n{rest}{_run_logs(setup['tmp'] / 'sigint')}")
     assert leftovers(prefix) == [], rest
+
+
+def _run_logs(out: Path) -> str:
+    """The last lines of each node's log of a run in ``out`` (for a failure message)."""
+    parts = []
+    for log in sorted((out / "logs").glob("*.log")):
+        tail = log.read_text(errors="replace").splitlines()[-8:]
+        parts.append(f"\n--- {log.name}:\n" + "\n".join(tail))
+    return "".join(parts)
 
 
 def test_netns_commands_and_the_not_permitted_message(monkeypatch: pytest.MonkeyPatch) -> None:
