@@ -465,6 +465,23 @@ def test_identify_refuses_a_bag_without_the_modules_topics(tmp_path: Path) -> No
     assert not (tmp_path / "cal.yaml").exists()
 
 
+def test_a_second_identify_in_the_same_directory_is_refused(tmp_path: Path) -> None:
+    """Two identifies with their --out in one directory would share its excitation config
+    and bag (one fitted the other's configuration, once): the second is refused before it
+    writes anything."""
+    import fcntl
+
+    work = tmp_path / "identify"
+    work.mkdir()
+    with open(work / ".lock", "w") as held:    # as a running identify holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        code, err = run_cli("identify", "--config", CONFIG_A, "--out",
+                            str(tmp_path / "cal.yaml"))
+    assert code == 2, err
+    assert err.count("\n") == 0 and "another hdforce identify" in err and str(work) in err
+    assert not (work / "excitation.yaml").exists() and not (tmp_path / "cal.yaml").exists()
+
+
 def test_a_bag_with_a_second_writer_is_refused(tmp_path: Path) -> None:
     """Another run on the same ROS domain writes the same topics with the same stamps: its
     samples would silently mix with the module's own; a repeated identical one is fine."""

@@ -22,11 +22,13 @@ line and exit 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import itertools
 import math
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -221,35 +223,80 @@ def identify(config: Config, out: Path, *, bag: Path | None = None,
              duration: float = EXCITATION_DURATION,
              in_process: bool = False, progress: bool = True,
              log: Any = print) -> dict[str, Any]:
-    """Run (or read) the excitation, fit each module and write ``out``; the document."""
-    from hdforce.calibration import calibration_document, describe, write_calibration
+    """Run (or read) the excitation, fit each module and write ``out``; the document.
 
+    Raises
+    ------
+    HdforceError
+        Another identify is running its excitation in ``out``'s directory (see
+        :func:`_work_dir_lock`), or the bag or the fit fails.
+    """
     out.parent.mkdir(parents=True, exist_ok=True)
     source = f"bag {bag}" if bag is not None else "experiment"
-    if bag is None:
-        from hdforce.controller_gains import gains_for
-        from hdforce.gains import save_gains
-        from hdforce.nodes.graph import RunOptions, run_graph
+    with contextlib.ExitStack() as held:
+        if bag is None:
+            work = out.parent / "identify"
+            held.enter_context(_work_dir_lock(work))
+            bag = _excite(config, work, duration, in_process, progress, log)
+        return _fit(config, out, bag, source, log)
 
-        work = out.parent / "identify"
-        work.mkdir(parents=True, exist_ok=True)
-        exc = excitation_config(config).save(work / "excitation.yaml")
-        gains_path = work / "gains.yaml"
-        save_gains(gains_for(exc), gains_path)
-        bag = work / "bag"
-        if bag.exists():
-            import shutil
 
-            shutil.rmtree(bag)
-        log(f"identify: excitation run, {duration:g} s in free space, lockstep "
-            f"({'one process' if in_process else 'one process per node'})")
-        result = run_graph(RunOptions(config=exc, duration=duration, mode="lockstep",
-                                      in_process=in_process, free_space=True,
-                                      gains_file=gains_path, bag_path=bag, progress=progress,
-                                      log_dir=work / "logs", decimation=TRUTH_DECIMATION))
-        for f in result.faults:
-            log(f"identify: fault during the excitation: {f['node']} at t = {f['t']:.3f} s: "
-                f"{f['what']}; its samples from then on are not used")
+@contextlib.contextmanager
+def _work_dir_lock(work: Path) -> Iterator[None]:
+    """Hold ``work`` (the excitation's config, gains, bag and logs) for one identify at a
+    time: a second one with its ``--out`` in the same directory would overwrite the first
+    one's excitation config while its nodes load it, and fit one configuration's data
+    under the other's name (measured: two at once made config b's calibration from config
+    a's excitation). The lock is the kernel's (``flock``): a killed run leaves none behind.
+
+    Raises
+    ------
+    HdforceError
+        Another identify holds ``work``.
+    """
+    import fcntl
+
+    work.mkdir(parents=True, exist_ok=True)
+    with open(work / ".lock", "w") as fd:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise HdforceError(f"{work}: another hdforce identify is using this directory "
+                               f"(give this one an --out in another directory)") from None
+        yield
+
+
+def _excite(config: Config, work: Path, duration: float, in_process: bool, progress: bool,
+            log: Any) -> Path:
+    """Run the excitation experiment in ``work``; its bag."""
+    from hdforce.controller_gains import gains_for
+    from hdforce.gains import save_gains
+    from hdforce.nodes.graph import RunOptions, run_graph
+
+    exc = excitation_config(config).save(work / "excitation.yaml")
+    gains_path = work / "gains.yaml"
+    save_gains(gains_for(exc), gains_path)
+    bag = work / "bag"
+    if bag.exists():
+        import shutil
+
+        shutil.rmtree(bag)
+    log(f"identify: excitation run, {duration:g} s in free space, lockstep "
+        f"({'one process' if in_process else 'one process per node'})")
+    result = run_graph(RunOptions(config=exc, duration=duration, mode="lockstep",
+                                  in_process=in_process, free_space=True,
+                                  gains_file=gains_path, bag_path=bag, progress=progress,
+                                  log_dir=work / "logs", decimation=TRUTH_DECIMATION))
+    for f in result.faults:
+        log(f"identify: fault during the excitation: {f['node']} at t = {f['t']:.3f} s: "
+            f"{f['what']}; its samples from then on are not used")
+    return bag
+
+
+def _fit(config: Config, out: Path, bag: Path, source: str, log: Any) -> dict[str, Any]:
+    """Fit each module from ``bag``, write ``out`` and its figures; the document."""
+    from hdforce.calibration import calibration_document, describe, write_calibration
+
     t0 = time.monotonic()
     recs = recordings_from_bag(bag, config)
     # the hysteresis element is fitted for the input the estimator will run it with
