@@ -182,6 +182,22 @@ def test_save_round_trip(tmp_path: Path) -> None:
     assert yaml.safe_load((tmp_path / "x.yaml").read_text())["task"]["smooth_start"] == 0.5
 
 
+def test_run_refuses_a_task_its_constraint_cannot_serve(tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    """joint2 follows the surface (on_constraint) and there is none: one line before any
+    node starts (a joint module used to exit while starting, and the run with it)."""
+    raw = copy.deepcopy(load_config(A).raw)
+    raw["constraint"] = {"type": "none"}
+    bad = parse_config(raw, A).save(tmp_path / "free.yaml")
+    assert hdforce(["run", "--config", str(bad.path), "--duration", "1", "--out",
+                    str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "task.references.joint2" in err[0], err
+    assert "on_constraint needs a constraint" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("argv", [
     ["calibrate", "--config", A, "--duration", "0"],
     ["run", "--config", A, "--duration", "inf", "--out", "/tmp/never"],

@@ -123,9 +123,13 @@ def test_a_cut_link_is_a_fault_and_the_run_goes_on(setup: dict[str, Any]) -> Non
 def test_ctrl_c_removes_the_namespaces(setup: dict[str, Any]) -> None:
     # Free space (no baseline to compute first) and 60 simulated seconds: however loaded the
     # machine, the run is still going when Ctrl-C comes. With the 1.5 s of the other tests a
-    # run on a loaded CI machine once ended before it, and exited 0.
+    # run on a loaded CI machine once ended before it, and exited 0. Without the surface,
+    # joint2 holds its initial angle: its on_constraint reference made every joint module
+    # exit while starting, which the Ctrl-C usually beat (and on a loaded machine did not).
     raw = copy.deepcopy(setup["cfg"].raw)
     raw["constraint"] = {"type": "none"}
+    raw["task"]["references"]["joint2"] = {"type": "constant",
+                                           "value": raw["initial_state"]["q"]["joint2"]}
     free = parse_config(raw, setup["cfg"].path).save(setup["tmp"] / "config_a_free.yaml")
     env = {**ros_env(), "HDFORCE_CACHE_DIR": str(setup["tmp"] / "cache")}
     proc = subprocess.Popen(
@@ -153,8 +157,7 @@ def test_ctrl_c_removes_the_namespaces(setup: dict[str, Any]) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    # It stopped on the Ctrl-C, not on an error of its own (a CI run once found the
-    # namespaces gone 3 s in: this says why, if it happens again).
+    # It stopped on the Ctrl-C, not on an error of its own.
     assert proc.returncode != 0 and rest.strip().endswith("interrupted"), (
         f"exit {proc.returncode}:\n{rest}{_run_logs(setup['tmp'] / 'sigint')}")
     assert leftovers(prefix) == [], rest

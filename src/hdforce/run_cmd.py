@@ -81,7 +81,11 @@ def execute_run(config: Config, duration: float, out: Path, *, mode: str = "lock
     from hdforce.evaluation import compute_metrics, plot_latency, plot_run
     from hdforce.gains import save_gains
     from hdforce.nodes.graph import RunOptions, ensure_baseline, run_graph
+    from hdforce.reference import TaskReference
 
+    # The task's references against the constraint (e.g. an on_constraint reference with no
+    # constraint): one line here, not a module that exits while starting.
+    TaskReference(config)
     out.mkdir(parents=True, exist_ok=True)
     if calibration is not None:
         from hdforce.calibration import apply_calibration
