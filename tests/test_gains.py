@@ -135,6 +135,8 @@ def test_cli_gains_in_process(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     g = load_gains(out, load_config(CONFIG_A))
     assert f"{g.gamma:.6g}" in text and f"{g.hinf_norm:.6g}" in text
     assert "closed-loop eigenvalues" in text and "solve time" in text
+    # the data sheet's loop has room: every check over 6 dB and damping 0.05
+    assert "loop: spectral radius" in text and "thin margins" not in text
 
 
 def test_cli_gains_paper_literal_fails_with_one_line(

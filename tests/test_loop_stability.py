@@ -626,7 +626,25 @@ def test_cli_gains_checks_the_calibrated_loop(tmp_path: Path,
 
     lines = calibrated_loop_lines(cfg, cal)
     assert "calibrated loop" in lines[0]
-    assert lines[1:] == [ln for ln in text.splitlines() if " loop: " in ln]
+    assert lines[1:-1] == [ln for ln in text.splitlines() if " loop: " in ln]
+    # the exact element stiffens the drive in micro-motion: the thin checks are named, with
+    # the figures of their own lines
+    thin = lines[-1]
+    assert thin in text.splitlines() and thin.startswith("thin margins (under 6 dB")
+    entries = dict(e.split(": ", 1) for e in thin.split("docs/stability.md): ")[1].split("; "))
+    assert {"joint1 nominal_micro_free", "joint2 nominal_micro_free"} <= set(entries), thin
+    for name, figures in entries.items():
+        joint = name.split()[0]
+        label = {"nominal_micro_free": "nominal parameters with the drive stiffened",
+                 "plant_micro_free": "plant parameters with the drive stiffened"}[name.split()[1]]
+        [own] = [ln for ln in lines if ln.startswith(f"{joint} ({label}")]
+        margin = re.search(r"gain margin ([\d.]+) dB", figures)
+        if margin:
+            assert float(margin.group(1)) < 6.0 and f"gain margin {margin.group(1)} dB" in own
+        damped = re.search(r"([\d.]+) Hz at damping ([\d.]+)", figures)
+        if damped:
+            assert float(damped.group(2)) < 0.05
+            assert f"least damped {damped.group(1)} Hz, damping {damped.group(2)}" in own
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"hdforce_calibration": 1,
                                    "nominal": {"joint3": {"harmonic_drive": {"K_fo": 9.0e3}}}}))

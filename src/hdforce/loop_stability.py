@@ -1176,11 +1176,39 @@ def analyze(config: Config, gains: Gains, *, variants: Sequence[Variant] = VARIA
             for j in config.nominal.names}
 
 
+#: A stable check is reported thin below this gain margin (dB; the classic 6 dB: a factor of
+#: two in loop gain) ...
+THIN_GAIN_MARGIN_DB = 6.0
+#: ... or with a mode below this damping ratio (it rings for about 1 / (2π ζ) periods).
+THIN_DAMPING = 0.05
+
+
+def thin_checks(results: dict[str, dict[Variant, ModuleStability]]) -> list[str]:
+    """The stable checks with a gain margin under :data:`THIN_GAIN_MARGIN_DB` or a mode under
+    :data:`THIN_DAMPING`, as ``"<joint> <source>_<link>: <figures>"`` (the gains file's
+    variant names); an unstable check is reported as such by its own line."""
+    out: list[str] = []
+    for joint, by_variant in results.items():
+        for (source, link), r in by_variant.items():
+            if not r.stable:
+                continue
+            parts = []
+            if r.gain_margin_db < THIN_GAIN_MARGIN_DB:
+                parts.append(f"gain margin {_db(r.gain_margin_db)} dB")
+            ld = r.least_damped
+            if ld is not None and ld.damping < THIN_DAMPING:
+                parts.append(f"{ld.frequency_hz:.3g} Hz at damping {ld.damping:.3g}")
+            if parts:
+                out.append(f"{joint} {source}_{link}: {', '.join(parts)}")
+    return out
+
+
 def loop_report(config: Config, gains: Gains) -> tuple[dict[str, Any], list[str]]:
     """Every module's checks at :func:`task_times`: the gains file's ``loop`` section
     (:func:`loop_section`, with the configuration's fingerprint) and the lines ``hdforce
-    gains`` prints, one per module and check. A module whose loop is not linear at a point
-    (saturated or flagged) gets ``{"error": ...}`` and a ``not checked`` line."""
+    gains`` prints, one per module and check, then one ``thin margins`` line when a check is
+    stable with little room (:func:`thin_checks`). A module whose loop is not linear at a
+    point (saturated or flagged) gets ``{"error": ...}`` and a ``not checked`` line."""
     lines: list[str] = []
     results: dict[str, dict[Variant, ModuleStability]] = {}
     errors: dict[str, str] = {}
@@ -1202,6 +1230,11 @@ def loop_report(config: Config, gains: Gains) -> tuple[dict[str, Any], list[str]
         for k, ((source, link), r) in enumerate(results[joint].items()):
             label = joint if k == 0 else f"{joint} ({variant_label(source, link)})"
             lines.append(f"{label} {r.summary()}")
+    thin = thin_checks(results)
+    if thin:
+        lines.append(f"thin margins (under {THIN_GAIN_MARGIN_DB:g} dB of gain margin or a mode "
+                     f"under damping {THIN_DAMPING:g}; little room for what the check does not "
+                     f"model, docs/stability.md): {'; '.join(thin)}")
     return section, lines
 
 
