@@ -233,10 +233,9 @@ def identify(config: Config, out: Path, *, bag: Path | None = None,
     """
     out.parent.mkdir(parents=True, exist_ok=True)
     source = f"bag {bag}" if bag is not None else "experiment"
-    with contextlib.ExitStack() as held:
+    work = out.parent / "identify"
+    with _work_dir_lock(work) if bag is None else contextlib.nullcontext():
         if bag is None:
-            work = out.parent / "identify"
-            held.enter_context(_work_dir_lock(work))
             bag = _excite(config, work, duration, in_process, progress, log)
         return _fit(config, out, bag, source, log)
 
