@@ -102,4 +102,9 @@ controller:
   # tracking observer passed on to the inner loop's damping (150 N·m·s/rad × 3.4e-3 rad/s),
   # falls about 10x (docs/calibration.md, "The model-based link observer").
   velocity_observer: {link_bandwidth: 35.0, link_input: torque, motor_bandwidth: 300.0}
+  # Calibrated, part of the force error at the links' velocity reversals came from the
+  # free-space baseline's 1.5 Hz filter, which smeared the link's Coulomb flip over ~0.3 s:
+  # kept, 0.135 -> 0.130 N rms in process (docs/calibration.md, "The link's friction step in
+  # the baseline"). Config b and c did not gain.
+  estimator: {baseline_friction_step: true}
   transmission: {torque_gain: 2.0, damping: 150.0}

@@ -7,7 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hdforce.baseline import BaselineError, FreeSpaceBaseline
+from hdforce.baseline import (
+    BaselineError,
+    FreeSpaceBaseline,
+    coulomb_step_shapes,
+    fit_step_amplitude,
+)
 from hdforce.errors import HdforceError
 
 NAMES = ("joint1", "joint2")
@@ -168,3 +173,99 @@ def test_low_passed_removes_the_fast_content_and_keeps_the_motion_to_the_ends() 
         b.low_passed(600.0)
     with pytest.raises(BaselineError, match="too few"):
         FreeSpaceBaseline.from_samples([0.0, 1.0], [[0.0], [1.0]], ("j",), "x").low_passed(0.1)
+
+
+def _friction_run() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """20 s of a link reversing every π s (q̇ = cos t): a smooth torque, a Coulomb flip of
+    0.2 N·m (tanh(q̇ / 0.01)), a 5.73 Hz ripple and noise."""
+    t = np.arange(0.0, 20.0 + 5e-4, 1e-3)
+    smooth = 3.0 + 5.0 * np.sin(1.0 * t) + 0.25 * np.cos(t)
+    shape = np.tanh(np.cos(t) / 0.01)
+    fast = 0.3 * np.sin(2 * np.pi * 5.73 * t) + np.random.default_rng(1).normal(0, 0.03, t.size)
+    return t, smooth, shape, smooth + 0.2 * shape + fast
+
+
+def test_fit_step_amplitude_measures_the_coulomb_flip_against_an_independent_truth() -> None:
+    """The fitted amplitude of a known step in a smooth motion with a ripple and noise is
+    the step's (0.2 N·m) to 3 %; a step of the wrong sign gives 0 (a Coulomb friction
+    opposes the motion); a shape that never reverses (a held joint) gives 0; shapes must
+    match."""
+    t, smooth, shape, column = _friction_run()
+    c = fit_step_amplitude(t, column, shape, 1.5)
+    print(f"fitted step {c:.4f} N·m (true 0.2)")
+    assert c == pytest.approx(0.2, rel=0.03)
+    assert fit_step_amplitude(t, smooth - 0.2 * shape, shape, 1.5) == 0.0
+    assert fit_step_amplitude(t, column, np.tanh(np.full(t.size, 0.3) / 0.01), 1.5) == 0.0
+    with pytest.raises(ValueError, match="one length"):
+        fit_step_amplitude(t, column, shape[:-1], 1.5)
+
+
+def test_low_passed_keeps_a_step_it_is_given_and_smears_it_otherwise() -> None:
+    """Through 1.5 Hz, a column with the Coulomb flip loses the ripple either way; with the
+    step's shape the flip survives (error under 15 % of the 0.4 N·m flip around each
+    reversal), without it the filter spreads it (over 40 %). A malformed shape is an
+    error that names the joint."""
+    t, smooth, shape, column = _friction_run()
+    truth = smooth + 0.2 * shape
+    b = FreeSpaceBaseline.from_samples(t, column[:, None], ("j1",), "fp")
+    kept = b.low_passed(1.5, steps={"j1": shape}).torque[:, 0] - truth
+    plain = b.low_passed(1.5).torque[:, 0] - truth
+    inner = (t >= 1.0) & (t <= 19.0)
+    print(f"around the reversals: max error {np.abs(kept[inner]).max():.4f} N·m with the "
+          f"step, {np.abs(plain[inner]).max():.4f} N·m without")
+    assert np.abs(kept[inner]).max() < 0.15 * 0.4
+    assert np.abs(plain[inner]).max() > 0.4 * 0.4
+    with pytest.raises(BaselineError, match="step shape of j1"):
+        b.low_passed(1.5, steps={"j1": shape[:10]})
+
+
+def test_coulomb_step_shapes_follow_each_modules_reference_velocity() -> None:
+    """The shape is tanh(q̇_d / v_s) with q̇_d from the task's reference (the same as
+    TaskReference gives) and v_s the module's nominal velocity scale."""
+    from hdforce.config import load_config
+    from hdforce.reference import TaskReference
+
+    cfg = load_config("config/config_a.yaml")
+    times = np.array([0.0, 1.0, 3.0, 4.5, 7.9])
+    shapes = coulomb_step_shapes(cfg, times, ["joint2"])
+    assert list(shapes) == ["joint2"]
+    ref = TaskReference(cfg)
+    v_s = cfg.nominal.module("joint2").friction.coulomb_velocity_scale
+    want = np.tanh(np.array([ref.at(float(x)).qdot_d[1] for x in times]) / v_s)
+    np.testing.assert_allclose(shapes["joint2"], want, rtol=0, atol=1e-12)
+
+
+def test_baseline_from_record_keeps_the_friction_step_of_a_calibrated_joint() -> None:
+    """hdforce's baseline from a free-space record (config a, joint1 told a hysteresis
+    element, i.e. calibrated): joint1's column keeps a 0.2 N·m Coulomb flip at its reference's
+    reversals through the 1.5 Hz filter when ``baseline_friction_step`` is set; joint2,
+    on the data sheet, keeps its raw column either way."""
+    from hdforce.config import Config, load_config
+    from hdforce.evaluation import RunRecord
+    from hdforce.nodes.graph import baseline_from_record
+
+    told = {"nominal": {"joint1": {"harmonic_drive": {"hysteresis": {"torque": 0.5,
+                                                                     "stiffness": 5e4}}}}}
+    cfg = load_config("config/config_a.yaml").with_overrides(told)
+    t = np.arange(0.0, 20.0 + 5e-4, 1e-3)
+    shape = coulomb_step_shapes(cfg, t, ["joint1"])["joint1"]
+    smooth = 3.0 + 5.0 * np.sin(t)
+    ripple = 0.3 * np.sin(2 * np.pi * 5.73 * t)
+    tau_hat = np.column_stack([smooth + 0.2 * shape + ripple, smooth + ripple])
+    zeros = np.zeros_like(tau_hat)
+    rec = RunRecord(names=cfg.joint_names, time=t, link_angle=zeros, joint_torque=zeros,
+                    constraint_force=np.zeros(t.size), tau_hat=tau_hat, motor_torque=zeros)
+    def told_step(keep: bool) -> Config:
+        return cfg.with_overrides({"controller": {"estimator": {"baseline_friction_step": keep}}})
+
+    plain = baseline_from_record(told_step(False), rec, "k")
+    kept = baseline_from_record(told_step(True), rec, "k")
+    inner = (t >= 2.0) & (t <= 19.0)
+    truth = smooth + 0.2 * shape
+    err_kept = np.abs(kept.torque[inner, 0] - truth[inner]).max()
+    err_plain = np.abs(plain.torque[inner, 0] - truth[inner]).max()
+    print(f"joint1 around its reversals: max error {err_kept:.4f} N·m kept, "
+          f"{err_plain:.4f} N·m smeared")
+    assert err_kept < 0.04 < 0.12 < err_plain
+    assert np.array_equal(kept.torque[:, 1], tau_hat[:, 1])
+    assert np.array_equal(plain.torque[:, 1], tau_hat[:, 1])

@@ -37,14 +37,19 @@ def test_paper_configurations_load() -> None:
     # the same controller section for c, but for its link observer's bandwidth (its light third
     # link needs 70 Hz: docs/stability.md, "A held link")
     assert c.controller.velocity_observer.link_bandwidth == 70.0
+    # and for a's free-space baseline, which keeps the links' Coulomb step (docs/calibration.md,
+    # "The link's friction step in the baseline"): the one setting a has and b and c have not
+    assert a.controller.estimator.baseline_friction_step
+    assert not b.controller.estimator.baseline_friction_step
+    a_shared = dataclasses.replace(a.controller, estimator=b.controller.estimator)
     assert dataclasses.replace(
         c.controller, velocity_observer=dataclasses.replace(
             c.controller.velocity_observer,
-            link_bandwidth=a.controller.velocity_observer.link_bandwidth)) == a.controller
+            link_bandwidth=a.controller.velocity_observer.link_bandwidth)) == a_shared
     assert a.plant.module("joint2").mounting == "base"
     assert b.plant.module("joint2").mounting == "serial"
     assert a.constraint.type == "line" and b.constraint.type == "joint_cosine"
-    assert a.controller == b.controller  # one set of controller parameters for both
+    assert a_shared == b.controller  # otherwise one set of controller parameters for all
     # realistic by default: the controllers are told the data sheet, not the plant
     for cfg in (a, b, c):
         assert cfg.nominal != cfg.plant

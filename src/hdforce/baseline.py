@@ -20,15 +20,19 @@ from __future__ import annotations
 import bisect
 import math
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hdforce.atomic_file import replaced_atomically
 from hdforce.errors import HdforceError
+
+if TYPE_CHECKING:
+    from hdforce.config import Config
 
 FloatArray = NDArray[np.float64]
 
@@ -55,6 +59,113 @@ def _reflect(edge: FloatArray, inner: FloatArray) -> FloatArray:
     x = np.arange(k, dtype=np.float64) - (k - 1)
     at_edge = np.polyfit(x, edge, 2 if k > 3 else 1)[-1]     # the fit's value at x = 0
     out: FloatArray = 2.0 * at_edge - inner
+    return out
+
+
+def _zero_phase(time: FloatArray, column: FloatArray, cutoff_hz: float) -> FloatArray:
+    """``column`` (k,) through :meth:`FreeSpaceBaseline.low_passed`'s zero-phase low-pass
+    (resampled to the mean spacing, ends extended by the odd parabola reflection)."""
+    from scipy.signal import butter, sosfiltfilt
+
+    k = time.size
+    dt = float(time[-1] - time[0]) / (k - 1)
+    grid = time[0] + dt * np.arange(k)
+    even = np.interp(grid, time, column)
+    sos = butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
+    pad = min(k - 1, math.ceil(3.0 / (cutoff_hz * dt)))
+    fit = max(2, min(k, math.ceil(1.0 / (cutoff_hz * dt))))
+    ext = np.concatenate([_reflect(even[:fit][::-1], even[1:pad + 1][::-1]),
+                          even, _reflect(even[-fit:], even[-pad - 1:-1][::-1])])
+    smooth = sosfiltfilt(sos, ext, padtype=None)[pad:pad + k]
+    return np.asarray(np.interp(time, grid, smooth), dtype=np.float64)
+
+
+#: A step shape whose fast content (what the low-pass removes) peaks under this (of a
+#: unit step) has no reversal in the run: its amplitude is not fitted (a held joint).
+STEP_MIN_FAST = 0.05
+
+
+def fit_step_amplitude(time: ArrayLike, column: ArrayLike, shape: ArrayLike,
+                       cutoff_hz: float) -> float:
+    """Least-squares amplitude c >= 0 of the step ``shape`` in the fast content of ``column``.
+
+    Both go through the same zero-phase low-pass as :meth:`FreeSpaceBaseline.low_passed`;
+    c minimizes ``|HP(column) - c HP(shape)|²`` with ``HP(x) = x - LP(x)``, over the whole
+    record. What the filter would smear is the step's fast part, so that is where it is
+    measured; the smooth rest of the column (the motion's torque) has little there. A Coulomb
+    friction opposes the motion, so a negative fit is no step of that kind: 0. So is a shape
+    with no reversal (its fast part peaks under :data:`STEP_MIN_FAST`).
+
+    Parameters
+    ----------
+    time : (k,) array_like
+        Sample times (s), strictly increasing, k >= 3.
+    column : (k,) array_like
+        Free-space torque estimate (N·m).
+    shape : (k,) array_like
+        The step's shape, dimensionless (e.g. tanh(q̇_d / v_s), from -1 to 1).
+    cutoff_hz : float
+        The low-pass's cutoff (Hz).
+
+    Returns
+    -------
+    float
+        c (N·m per unit of shape).
+    """
+    t = np.asarray(time, dtype=np.float64)
+    y = np.asarray(column, dtype=np.float64)
+    s = np.asarray(shape, dtype=np.float64)
+    if not (t.ndim == y.ndim == s.ndim == 1 and t.size == y.size == s.size):
+        raise ValueError(f"time, column and shape must be 1-D of one length, got "
+                         f"{t.shape}, {y.shape}, {s.shape}")
+    fast_s = s - _zero_phase(t, s, cutoff_hz)
+    if not np.max(np.abs(fast_s)) >= STEP_MIN_FAST:
+        return 0.0
+    fast_y = y - _zero_phase(t, y, cutoff_hz)
+    c = float(fast_y @ fast_s) / float(fast_s @ fast_s)
+    return max(0.0, c)
+
+
+def _step_shape(shape: ArrayLike, k: int, joint: str) -> FloatArray:
+    s = np.asarray(shape, dtype=np.float64)
+    if s.shape != (k,) or not np.all(np.isfinite(s)):
+        raise BaselineError("<memory>", f"step shape of {joint} must be {k} finite values, "
+                                        f"got shape {s.shape}")
+    return s
+
+
+def coulomb_step_shapes(config: Config, times: ArrayLike,
+                        joints: Sequence[str]) -> dict[str, FloatArray]:
+    """The link's Coulomb friction along the task, per joint: ``tanh(q̇_d,i(t) / v_s,i)``.
+
+    q̇_d,i is the joint's reference velocity (every module computes the task's reference) and
+    v_s,i its nominal ``friction.coulomb_velocity_scale``: the shape of the friction's flip
+    when the link reverses, which the free-space run and the constrained run of the same
+    task both go through at the same time (their links follow one reference). The amplitude
+    is the plant's, unknown to the module: :func:`fit_step_amplitude` measures it.
+
+    Parameters
+    ----------
+    config : Config
+    times : (k,) array_like
+        Sample times (s).
+    joints : sequence of str
+
+    Returns
+    -------
+    dict
+        Joint name to (k,) array.
+    """
+    from hdforce.reference import TaskReference
+
+    ref = TaskReference(config)
+    t = np.asarray(times, dtype=np.float64)
+    qdot = np.array([ref.at_lists(float(x)).qdot_d for x in t], dtype=np.float64)
+    out: dict[str, FloatArray] = {}
+    for name in joints:
+        i = config.nominal.index(name)
+        v_s = config.nominal.module(name).friction.coulomb_velocity_scale
+        out[name] = np.tanh(qdot[:, i] / v_s)
     return out
 
 
@@ -150,8 +261,8 @@ class FreeSpaceBaseline:
                    torque=np.asarray(torques, dtype=np.float64),
                    names=tuple(names), fingerprint=fingerprint)
 
-    def low_passed(self, cutoff_hz: float,
-                   joints: Sequence[str] | None = None) -> FreeSpaceBaseline:
+    def low_passed(self, cutoff_hz: float, joints: Sequence[str] | None = None,
+                   steps: Mapping[str, ArrayLike] | None = None) -> FreeSpaceBaseline:
         """The baseline with the columns of ``joints`` (default: all) through a zero-phase
         low-pass at ``cutoff_hz`` (Hz); 0 or no joint = unchanged.
 
@@ -165,12 +276,17 @@ class FreeSpaceBaseline:
         vibration, the encoders' noise and the kinematic error's ripple, which follows the
         wave-generator angle, not the time (the constrained run's deflection moves that angle
         by tenths of a radian). Needs at least 3 samples and a cutoff under Nyquist.
+
+        ``steps`` keeps a step that *does* repeat: for a joint in it, a shape s(t)
+        (dimensionless, sampled at :attr:`time`; the link's Coulomb friction along the task,
+        :func:`coulomb_step_shapes`) whose amplitude c is fitted to the column's fast content
+        (:func:`fit_step_amplitude`), and the column becomes ``LP(τ − c s) + c s``: the
+        filter no longer smears the friction's flip at a velocity reversal over ~1 / cutoff
+        seconds.
         """
         cols = list(range(self.n)) if joints is None else [self.index(j) for j in joints]
         if cutoff_hz == 0.0 or not cols:
             return self
-        from scipy.signal import butter, sosfiltfilt
-
         t = self.time
         if t.size < 3:
             raise BaselineError("<memory>", f"{t.size} sample(s) are too few to filter")
@@ -178,17 +294,17 @@ class FreeSpaceBaseline:
         if not 0.0 < cutoff_hz < 0.5 / dt:
             raise BaselineError("<memory>", f"filter cutoff {cutoff_hz:g} Hz is not in "
                                             f"(0, {0.5 / dt:g}) Hz")
-        grid = t[0] + dt * np.arange(t.size)
-        even = np.column_stack([np.interp(grid, t, self.torque[:, j]) for j in cols])
-        sos = butter(2, cutoff_hz, fs=1.0 / dt, output="sos")
-        pad = min(t.size - 1, math.ceil(3.0 / (cutoff_hz * dt)))
-        fit = max(2, min(t.size, math.ceil(1.0 / (cutoff_hz * dt))))
-        ext = np.concatenate([_reflect(even[:fit][::-1], even[1:pad + 1][::-1]),
-                              even, _reflect(even[-fit:], even[-pad - 1:-1][::-1])])
-        smooth = sosfiltfilt(sos, ext, axis=0, padtype=None)[pad:pad + t.size]
         back = np.array(self.torque)
-        for k, j in enumerate(cols):
-            back[:, j] = np.interp(t, grid, smooth[:, k])
+        for j in cols:
+            column = back[:, j]
+            shape = None
+            if steps is not None and self.names[j] in steps:
+                shape = _step_shape(steps[self.names[j]], t.size, self.names[j])
+            if shape is None:
+                back[:, j] = _zero_phase(t, column, cutoff_hz)
+                continue
+            c = fit_step_amplitude(t, column, shape, cutoff_hz)
+            back[:, j] = _zero_phase(t, column - c * shape, cutoff_hz) + c * shape
         return FreeSpaceBaseline.from_samples(t, back, self.names, self.fingerprint)
 
     def save(self, path: str | Path) -> None:

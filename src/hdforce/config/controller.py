@@ -211,6 +211,16 @@ class EstimatorParams:
         estimate carries the kinematic error as phantom torque in both runs, nearly in phase,
         and the raw baseline cancels part of it (config a on the data sheet: 1.13 N rms raw,
         1.40 N filtered at 1.5 Hz; docs/calibration.md).
+    baseline_friction_step : bool
+        Keep the link's Coulomb friction step out of that low-pass (default false): at each
+        velocity reversal of the task the free-space torque flips by twice the link's Coulomb
+        friction within tens of milliseconds, in the constrained run at the same time, and
+        the 1.5 Hz filter would spread the flip over ~0.3 s of wrong constraint torque. The
+        step's shape is ``tanh(q̇_d / coulomb_velocity_scale)`` along the module's reference;
+        its amplitude is fitted to the free run's own estimate
+        (:func:`hdforce.baseline.fit_step_amplitude`). Config a, calibrated, sets it:
+        0.135 -> 0.130 N rms in process; b and c did not gain (docs/calibration.md, "The
+        link's friction step in the baseline").
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
@@ -223,6 +233,7 @@ class EstimatorParams:
     hysteresis_tracker_hz: Annotated[float, Gt(0), NUM] = 20.0
     hysteresis_tracker_damping: Annotated[float, Gt(0), NUM] = 0.7
     baseline_filter_hz: Annotated[float, Ge(0), NUM] = 1.5
+    baseline_friction_step: Annotated[bool, BOOL] = False
 
 
 @dataclass(frozen=True)

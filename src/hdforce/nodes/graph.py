@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from hdforce.baseline import FreeSpaceBaseline
+from hdforce.baseline import FreeSpaceBaseline, coulomb_step_shapes
 from hdforce.config import Config
 from hdforce.errors import HdforceError
 from hdforce.evaluation import RunRecord
@@ -874,15 +874,21 @@ def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpa
     """τ_free per joint over time from a free-space run's telemetry (the modules' own τ̂);
     the joints whose estimator was told a calibrated drive (a kinematic error or a hysteresis
     element) through the
-    zero-phase low-pass ``controller.estimator.baseline_filter_hz``
-    (:meth:`FreeSpaceBaseline.low_passed`; docs/calibration.md)."""
+    zero-phase low-pass ``controller.estimator.baseline_filter_hz``, which keeps their link's
+    Coulomb friction step unless ``baseline_friction_step`` is false
+    (:meth:`FreeSpaceBaseline.low_passed`, :func:`coulomb_step_shapes`;
+    docs/calibration.md)."""
     ok = np.all(np.isfinite(record.tau_hat), axis=1)
     if not np.any(ok):
         raise RunError("the free-space run produced no torque estimates")
     raw = FreeSpaceBaseline.from_samples(record.time[ok], record.tau_hat[ok],
                                          list(config.joint_names), key)
     calibrated = [j for j in config.joint_names if _calibrated(config, j)]
-    return raw.low_passed(config.controller.estimator.baseline_filter_hz, calibrated)
+    est = config.controller.estimator
+    steps = None
+    if est.baseline_friction_step and calibrated and est.baseline_filter_hz > 0.0:
+        steps = coulomb_step_shapes(config, raw.time, calibrated)
+    return raw.low_passed(est.baseline_filter_hz, calibrated, steps=steps)
 
 
 def ensure_baseline(config: Config, duration: float, *, gains_file: Path | None = None,
