@@ -102,9 +102,13 @@ controller:
   # tracking observer passed on to the inner loop's damping (150 N·m·s/rad × 3.4e-3 rad/s),
   # falls about 10x (docs/calibration.md, "The model-based link observer").
   velocity_observer: {link_bandwidth: 35.0, link_input: torque, motor_bandwidth: 300.0}
-  # Calibrated, part of the force error at the links' velocity reversals came from the
-  # free-space baseline's 1.5 Hz filter, which smeared the link's Coulomb flip over ~0.3 s:
-  # kept, 0.135 -> 0.130 N rms in process (docs/calibration.md, "The link's friction step in
-  # the baseline"). Config b and c did not gain.
+  # Calibrated, the force error at the links' velocity reversals came from the free-space
+  # baseline's 1.5 Hz filter, which smeared the link's Coulomb flip over ~0.3 s, and from a
+  # force integral too slow for joint2's kinematic error at 2-10 Hz: the step kept and the
+  # integral 3x faster, 0.135 -> 0.107 N rms in process (docs/calibration.md, "The link's
+  # friction step in the baseline"). The price, in `hdforce gains --calibration`: joint2's
+  # micro-motion gain margin at ~160 Hz, 2.48 -> 2.19 dB on the plant's parameters (0.89 ->
+  # 0.32 dB on the nominal ones, which have no drive damping). Config b and c did not gain.
   estimator: {baseline_friction_step: true}
+  force: {integral_gain: 150.0}
   transmission: {torque_gain: 2.0, damping: 150.0}

@@ -37,11 +37,14 @@ def test_paper_configurations_load() -> None:
     # the same controller section for c, but for its link observer's bandwidth (its light third
     # link needs 70 Hz: docs/stability.md, "A held link")
     assert c.controller.velocity_observer.link_bandwidth == 70.0
-    # and for a's free-space baseline, which keeps the links' Coulomb step (docs/calibration.md,
-    # "The link's friction step in the baseline"): the one setting a has and b and c have not
+    # and for a's free-space baseline, which keeps the links' Coulomb step, and its faster
+    # force integral (docs/calibration.md, "The link's friction step in the baseline"): the
+    # two settings a has and b and c have not
     assert a.controller.estimator.baseline_friction_step
     assert not b.controller.estimator.baseline_friction_step
-    a_shared = dataclasses.replace(a.controller, estimator=b.controller.estimator)
+    assert a.controller.force.integral_gain == 3.0 * b.controller.force.integral_gain
+    a_shared = dataclasses.replace(a.controller, estimator=b.controller.estimator,
+                                   force=b.controller.force)
     assert dataclasses.replace(
         c.controller, velocity_observer=dataclasses.replace(
             c.controller.velocity_observer,

@@ -272,14 +272,15 @@ def _pencil(y: np.ndarray, order: int) -> np.ndarray:
     return np.asarray(np.linalg.eigvals(np.diag(1.0 / s) @ U.T @ Y[:, 1:] @ Vh.T))
 
 
-#: The inner loop and observers config a shipped with before the micro-motion check
-#: (docs/stability.md): its transmission mode (~81 Hz, ζ 0.26) is the least-damped mode, sharp
-#: enough for the fit to pin it. With the shipped settings the slow modes are the least damped
-#: (docs/stability.md's table), and the fit has nothing sharp to compare.
+#: The inner loop, observers and force integral config a shipped with before the micro-motion
+#: check (docs/stability.md): its transmission mode (~81 Hz, ζ 0.26) is the least-damped mode,
+#: sharp enough for the fit to pin it. With the shipped settings the slow modes are the least
+#: damped (docs/stability.md's table), and the fit has nothing sharp to compare.
 LIGHTLY_DAMPED = {"controller": {"velocity_observer": {"link_bandwidth": 150.0,
                                                        "link_input": "none",
                                                        "motor_bandwidth": 150.0},
-                                 "transmission": {"torque_gain": 3.0, "damping": 100.0}}}
+                                 "transmission": {"torque_gain": 3.0, "damping": 100.0},
+                                 "force": {"integral_gain": 50.0}}}
 
 
 @pytest.fixture(scope="module")
@@ -416,6 +417,50 @@ def test_micro_motion_check_stiffens_the_drive_by_its_hysteresis_element(
     ideal = load_config(IDEAL_B)
     none = ls.analyze_module(ideal, "joint1", gains_for(ideal), times=[T0], margins=False)
     assert not any(src.endswith("_micro") for src, _ in none)
+
+
+def test_micro_motion_dwell_of_a_sinusoidal_torque_and_a_held_one() -> None:
+    """How long the drive stays in micro-motion: the longest window in which the module's
+    torque varies by less than the element's band 2 τ_h K_s / σ_h. For a torque A sin(ω t)
+    (no force), that window is centred on an extremum: A (1 - cos(ω w / 2)) = band, so
+    w = (2 / ω) arccos(1 - band / A), to the 0.01 s grid. A constant torque (a held joint)
+    never leaves it: inf, and no slow limit. Without an element: 0."""
+    from hdforce.baseline import FreeSpaceBaseline
+
+    told = load_config(CONFIG_A).with_overrides({
+        "task": {"force": {"sin": 0.0}},
+        "nominal": {"joint1": {"harmonic_drive": {"hysteresis": {"torque": 0.8,
+                                                                 "stiffness": 5.0e4}}}}})
+    t = np.arange(0.0, 12.0, 0.001)
+    A, w = 20.0, 1.0
+    moving = FreeSpaceBaseline.from_samples(
+        t, np.column_stack([A * np.sin(w * t), np.full(t.size, 3.0)]), told.joint_names, "x")
+    hd = told.nominal.module("joint1").harmonic_drive
+    band = 2.0 * 0.8 * hd.K_fo * (1.0 + (hd.C_f * A) ** 2) / 5.0e4
+    want = 2.0 / w * math.acos(1.0 - band / A)
+    got = ls.micro_motion_dwell(told, "joint1", "nominal_micro", moving)
+    print(f"dwell {got:.3f} s (closed form {want:.3f} s, band {band:.3f} N·m)")
+    assert got == pytest.approx(want, abs=0.011)
+    assert ls.micro_motion_slow_limit(told, "joint1", "nominal_micro", moving) == \
+        pytest.approx(1.0 / got)
+    held = FreeSpaceBaseline.from_samples(t, np.full((t.size, 2), 3.0), told.joint_names, "x")
+    assert ls.micro_motion_dwell(told, "joint1", "nominal_micro", held) == math.inf
+    assert ls.micro_motion_slow_limit(told, "joint1", "nominal_micro", held) == 0.0
+    assert ls.micro_motion_dwell(told, "joint2", "nominal_micro", moving) == 0.0
+    assert ls.micro_motion_slow_limit(told, "joint1", "nominal", moving) == 0.0
+
+
+def test_a_slow_limit_leaves_the_slow_modes_out_of_radius_and_margins() -> None:
+    """A loop with a slow unstable mode (z = 1.0005, 0.08 Hz at 1 kHz) and a fast stable
+    one: its spectral radius is the slow mode's; with a slow limit of 1 Hz it is the fast
+    one's, and the slow mode's growth over 1 / limit seconds is e^(0.5) = 1.65."""
+    slow, fast = 1.0005, 0.9 * complex(math.cos(0.5), math.sin(0.5))
+    assert ls.is_slow(slow, 2 * math.pi * 1.0 * 1e-3) and not ls.is_slow(fast, 2 * math.pi * 1e-3)
+    assert not ls.is_slow(slow, 0.0)
+    M = np.array([[slow, 0.0, 0.0], [0.0, fast.real, -fast.imag], [0.0, fast.imag, fast.real]])
+    assert ls.visible_radius(M, []) == pytest.approx(slow)
+    assert ls.visible_radius(M, [], 2 * math.pi * 1e-3) == pytest.approx(0.9)
+    assert slow ** 1000.0 == pytest.approx(math.exp(0.5), rel=1e-3)
 
 
 def _told_the_plant(cfg: Config, element: bool = True, kinematic: bool = True) -> Config:

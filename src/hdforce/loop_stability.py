@@ -47,7 +47,11 @@ plant (continuous, then zero-order hold over ``T``)
     loop (docs/stability.md, "Micro-motion"). A calibrated law's own element is linearized
     the same way (:data:`ElementView`): held (as when saturated: its torque constant), against the
     ``nominal`` and ``plant`` plants, and at the centre of its loop, the spring ``σ_h`` on
-    its input, against the ``*_micro`` ones.
+    its input, against the ``*_micro`` ones. Micro-motion lasts only while the drive's
+    deflection stays within the element's loop; for a module whose task moves it through the
+    loop, a ``*_micro`` check counts only the modes whose natural period fits in that time
+    (:func:`micro_motion_slow_limit`: about 0.5 s, modes above ~2 Hz, in config a) and
+    reports what the slower ones, left to the ``nominal`` / ``plant`` checks, could do in it.
     The constraint torque τ_c is an exogenous input (``link="free"``): the module's decentralized
     view, in which everything the other modules and the surface do is a disturbance.
     ``link="locked"`` is the other limit, a link that a stiff constraint holds still (the other
@@ -110,6 +114,7 @@ extra one-sample delays on the command with spectral radius < 1).
 
 from __future__ import annotations
 
+import collections
 import copy
 import math
 from collections.abc import Callable, Sequence
@@ -320,6 +325,14 @@ class PointStability:
     delay_margin : int
         Largest number of extra one-sample command delays with spectral radius < 1 for every
         delay up to it (-1 when unstable without; DELAY_SEARCH_MAX when none was found).
+    slow_limit_hz : float
+        Modes of natural frequency under this (Hz) are left out of every figure above
+        (:func:`micro_motion_slow_limit`); 0: none.
+    slow_modes : int
+        How many visible modes that left out.
+    slow_growth : float
+        The largest factor by which one of them grows (> 1) or decays (< 1) in ``1 /
+        slow_limit_hz`` seconds, the time the drive stays in micro-motion; 0 without one.
     """
 
     point: OperatingPoint
@@ -330,6 +343,9 @@ class PointStability:
     gain_margin_db: float
     gain_margin_low_db: float
     delay_margin: int
+    slow_limit_hz: float = 0.0
+    slow_modes: int = 0
+    slow_growth: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -396,7 +412,25 @@ class ModuleStability:
         ld = self.least_damped
         if ld is not None:
             text += f"; least damped {ld.frequency_hz:.3g} Hz, damping {ld.damping:.3g}"
+        limit = self.slow_limit_hz
+        if limit > 0.0:
+            text += (f"; modes under {limit:.3g} Hz left to the large-motion checks (the drive "
+                     f"stays in micro-motion for {1.0 / limit:.3g} s at most")
+            n = max(p.slow_modes for p in self.points)
+            if n:
+                text += f", in which the fastest-growing of them grows {self.slow_growth:.3g}x"
+            text += ")"
         return text
+
+    @property
+    def slow_limit_hz(self) -> float:
+        """:attr:`PointStability.slow_limit_hz` (the same at every point)."""
+        return max(p.slow_limit_hz for p in self.points)
+
+    @property
+    def slow_growth(self) -> float:
+        """Max of :attr:`PointStability.slow_growth` over the points."""
+        return max(p.slow_growth for p in self.points)
 
     def to_dict(self) -> dict[str, Any]:
         """The YAML-ready figures of this check."""
@@ -417,6 +451,10 @@ class ModuleStability:
         if ld is not None:
             out["least_damped_mode"] = {"frequency_hz": float(ld.frequency_hz),
                                         "damping": float(ld.damping)}
+        if self.slow_limit_hz > 0.0:
+            out["slow_modes"] = {"under_hz": float(self.slow_limit_hz),
+                                 "count": max(p.slow_modes for p in self.points),
+                                 "growth": float(self.slow_growth)}
         return out
 
 
@@ -510,6 +548,89 @@ def hysteresis_stiffness(mod: ModuleParams, source: Source) -> float:
     """
     h = mod.transmission.hysteresis if _base(source) == "plant" else mod.harmonic_drive.hysteresis
     return float(h.stiffness) if h.torque > 0.0 else 0.0
+
+
+def micro_motion_dwell(config: Config, joint: str, source: Source,
+                       baseline: FreeSpaceBaseline | None, step: float = 0.01) -> float:
+    """The longest time (s) the module's drive stays in micro-motion along one task period;
+    inf when it never leaves it (a held joint).
+
+    The drive is in micro-motion while its deflection moves by less than its hysteresis
+    element's loop width ``2 τ_h / σ_h`` (32 µrad for 0.8 N·m and 5·10⁴ N·m/rad): a
+    transmitted torque that varies by less than ``2 τ_h K_s / σ_h``, with K_s the flexspline's
+    stiffest slope along the task, ``K_fo (1 + (C_f τ_max)²)`` (eq. 9; a larger band, a longer
+    time). The torque is the nominal model's along the task, ``τ_free - J_Φ,i f_d``
+    (``baseline``: :func:`free_space_baseline`; without one, no force), from the end of the
+    smooth start over one period (:func:`task_times`); the result is the longest window of it
+    whose range is within the band. ``source`` chooses the element (:func:`hysteresis_stiffness`):
+    0 (no element) gives 0.
+    """
+    robot = _robot(config, source)
+    mod = robot.module(joint)
+    h = mod.transmission.hysteresis if _base(source) == "plant" else mod.harmonic_drive.hysteresis
+    if not h.torque > 0.0:
+        return 0.0
+    times = task_times(config)
+    period = (times[1] - times[0]) * len(times)
+    t0 = float(config.task.smooth_start)
+    grid = np.arange(t0, t0 + period + 0.5 * step, step)
+    i = config.nominal.index(joint)
+    walker = TaskReference(config)
+    tau = np.zeros(grid.size)
+    t = 0.0
+    while t + step < t0:            # walk the on_constraint branch as the law does
+        t += step
+        walker.at_lists(t)
+    for k, tk in enumerate(grid.tolist()):
+        r = walker.at_lists(tk)
+        free = baseline.at(baseline.index(joint), tk) if baseline is not None else 0.0
+        tau[k] = free - (float(r.J_phi[i]) * float(r.f_d) if baseline is not None else 0.0)
+    hd = mod.harmonic_drive
+    k_s = hd.K_fo * (1.0 + (hd.C_f * float(np.max(np.abs(tau)))) ** 2)
+    band = 2.0 * h.torque * k_s / h.stiffness
+    # the longest window [a, b] with max - min <= band (two pointers, monotonic deques)
+    best = 0
+    lo_q: collections.deque[int] = collections.deque()
+    hi_q: collections.deque[int] = collections.deque()
+    a = 0
+    for b in range(tau.size):
+        while lo_q and tau[lo_q[-1]] >= tau[b]:
+            lo_q.pop()
+        lo_q.append(b)
+        while hi_q and tau[hi_q[-1]] <= tau[b]:
+            hi_q.pop()
+        hi_q.append(b)
+        while tau[hi_q[0]] - tau[lo_q[0]] > band:
+            a += 1
+            if lo_q[0] < a:
+                lo_q.popleft()
+            if hi_q[0] < a:
+                hi_q.popleft()
+        best = max(best, b - a)
+    if best == tau.size - 1:
+        return math.inf
+    return best * step
+
+
+def micro_motion_slow_limit(config: Config, joint: str, source: Source,
+                            baseline: FreeSpaceBaseline | None) -> float:
+    """The frequency (Hz) under which a ``*_micro`` check leaves a mode to the large-motion
+    checks: ``1 / micro_motion_dwell``, 0 for a drive that stays in micro-motion (a held
+    joint) or a non-micro source.
+
+    The micro-motion linearization holds only while the drive stays within its element's
+    loop (:func:`micro_motion_dwell`). A mode whose natural period is longer than that does
+    not live in micro-motion: before one period is over the task's stroke has taken the
+    element out of its loop, to the held element of the ``nominal`` / ``plant`` checks,
+    which check it. What such a mode can do within the dwell is reported
+    (:attr:`PointStability.slow_growth`).
+    """
+    if not _micro(source):
+        return 0.0
+    dwell = micro_motion_dwell(config, joint, source, baseline)
+    if not dwell > 0.0 or math.isinf(dwell):
+        return 0.0
+    return 1.0 / dwell
 
 
 def _link_force(dyn: ChainDynamics, mod: ModuleParams, i: int, ref: ReferencePoint,
@@ -978,22 +1099,33 @@ def modes(plant: StateSpace, law: StateSpace, steps: FloatArray
     return visible, hidden
 
 
-def visible_radius(M: FloatArray, hidden: Sequence[complex]) -> float:
+def visible_radius(M: FloatArray, hidden: Sequence[complex], slow_limit: float = 0.0
+                   ) -> float:
     """Largest |z| of ``M``'s eigenvalues once each hidden eigenvalue is taken out (the
     nearest one: a hidden mode has no command, so neither a gain nor a delay on the command
-    moves it)."""
+    moves it), and, with ``slow_limit`` > 0, every eigenvalue with ``|ln z| < slow_limit``
+    (a mode slower than that, in 1/sample: :func:`is_slow`); 0 when none is left."""
     w = list(np.linalg.eigvals(M))
     for h in hidden:
         k = min(range(len(w)), key=lambda j: abs(w[j] - h))
         w.pop(k)
-    return float(max(abs(z) for z in w))
+    return float(max((abs(z) for z in w if not is_slow(complex(z), slow_limit)), default=0.0))
+
+
+def is_slow(z: complex, slow_limit: float) -> bool:
+    """Whether the mode of eigenvalue ``z`` is slower than ``slow_limit`` (``|ln z|``, the
+    mode's ``|s| T``: natural frequency times the sample period); never with 0."""
+    if slow_limit <= 0.0 or z == 0:
+        return False
+    return abs(complex(math.log(abs(z)), math.atan2(z.imag, z.real))) < slow_limit
 
 
 def spectral_radius(plant: StateSpace, law: StateSpace, steps: FloatArray,
-                    gain: float = 1.0, delay: int = 0) -> float:
-    """Largest |z| of the visible modes of the loop with ``gain`` and ``delay`` (samples)."""
+                    gain: float = 1.0, delay: int = 0, slow_limit: float = 0.0) -> float:
+    """Largest |z| of the visible modes of the loop with ``gain`` and ``delay`` (samples),
+    those slower than ``slow_limit`` (:func:`is_slow`) left out."""
     _, hidden = modes(plant, law, steps)
-    return visible_radius(closed_loop(plant, law, gain, delay), hidden)
+    return visible_radius(closed_loop(plant, law, gain, delay), hidden, slow_limit)
 
 
 def _bisect(stable: Callable[[float], bool], good: float, bad: float, rel: float = 1e-3
@@ -1007,12 +1139,12 @@ def _bisect(stable: Callable[[float], bool], good: float, bad: float, rel: float
     return good
 
 
-def gain_margins(plant: StateSpace, law: StateSpace, hidden: Sequence[complex]
-                 ) -> tuple[float, float]:
+def gain_margins(plant: StateSpace, law: StateSpace, hidden: Sequence[complex],
+                 slow_limit: float = 0.0) -> tuple[float, float]:
     """(upper, lower) gain margins in dB (see :class:`PointStability`); ``hidden`` are the
-    hidden eigenvalues of the loop (:func:`modes`)."""
+    hidden eigenvalues of the loop (:func:`modes`), ``slow_limit`` as :func:`visible_radius`."""
     def stable(a: float) -> bool:
-        return visible_radius(closed_loop(plant, law, a), hidden) < 1.0
+        return visible_radius(closed_loop(plant, law, a), hidden, slow_limit) < 1.0
 
     if not stable(1.0):
         return math.nan, math.nan
@@ -1030,30 +1162,42 @@ def gain_margins(plant: StateSpace, law: StateSpace, hidden: Sequence[complex]
     return out[0], out[1]
 
 
-def delay_margin(plant: StateSpace, law: StateSpace, hidden: Sequence[complex]) -> int:
-    """Largest d with spectral radius < 1 for every extra command delay 0..d (samples)."""
-    if visible_radius(closed_loop(plant, law), hidden) >= 1.0:
+def delay_margin(plant: StateSpace, law: StateSpace, hidden: Sequence[complex],
+                 slow_limit: float = 0.0) -> int:
+    """Largest d with spectral radius < 1 for every extra command delay 0..d (samples);
+    ``slow_limit`` as :func:`visible_radius`."""
+    if visible_radius(closed_loop(plant, law), hidden, slow_limit) >= 1.0:
         return -1
     for d in range(1, DELAY_SEARCH_MAX + 1):
-        if visible_radius(closed_loop(plant, law, 1.0, d), hidden) >= 1.0:
+        if visible_radius(closed_loop(plant, law, 1.0, d), hidden, slow_limit) >= 1.0:
             return d - 1
     return DELAY_SEARCH_MAX
 
 
 def analyze_point(plant: StateSpace, law: StateSpace, steps: FloatArray, op: OperatingPoint,
-                  margins: bool = True) -> PointStability:
-    """Spectral radius, modes and margins of one linearized loop."""
+                  margins: bool = True, slow_limit_hz: float = 0.0) -> PointStability:
+    """Spectral radius, modes and margins of one linearized loop; with ``slow_limit_hz`` > 0
+    the modes of natural frequency under it are left out of all of them (:func:`is_slow`:
+    :func:`micro_motion_slow_limit`)."""
     vis, hid = modes(plant, law, steps)
     dt = plant.dt
-    all_modes = [Mode.of(z, dt) for z in vis]
+    slow_limit = 2.0 * math.pi * slow_limit_hz * dt
+    counted = [z for z in vis if not is_slow(z, slow_limit)]
+    if not counted:
+        raise ValueError(f"no mode of the loop is faster than {slow_limit_hz:g} Hz")
+    all_modes = [Mode.of(z, dt) for z in counted]
     dominant = max(all_modes, key=lambda m: m.magnitude)
     osc = [m for m in all_modes if m.z.imag > 0.0]
     least = min(osc, key=lambda m: m.damping) if osc else None
-    gm, gl = gain_margins(plant, law, hid) if margins else (math.nan, math.nan)
-    dm = delay_margin(plant, law, hid) if margins else -1
+    gm, gl = gain_margins(plant, law, hid, slow_limit) if margins else (math.nan, math.nan)
+    dm = delay_margin(plant, law, hid, slow_limit) if margins else -1
+    slow = [z for z in vis if is_slow(z, slow_limit)]
+    growth = max((abs(z) ** (1.0 / (slow_limit_hz * dt)) for z in slow), default=0.0)
     return PointStability(point=op, spectral_radius=dominant.magnitude, dominant=dominant,
                           least_damped=least, hidden=tuple(hid), gain_margin_db=gm,
-                          gain_margin_low_db=gl, delay_margin=dm)
+                          gain_margin_low_db=gl, delay_margin=dm,
+                          slow_limit_hz=slow_limit_hz, slow_modes=len(slow),
+                          slow_growth=growth)
 
 
 # ----------------------------------------------------------------------------------------
@@ -1151,6 +1295,8 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     def view(source: Source) -> ElementView:
         return element_view(source) if told_element else "held"
 
+    limits = {src: micro_motion_slow_limit(config, joint, src, baseline)
+              for src in {src for src, _ in todo}}
     for ref, warm in walked:
         laws = {v: _linearized_law(config, joint, gains, baseline, ref, warm, constrained, v)
                 for v in sorted({view(src) for src, _ in todo})}
@@ -1159,7 +1305,8 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
             op_v = op if source == "nominal" else operating_point(
                 config, joint, ref, source=source, force_control=constrained)
             P = discrete_plant(op_v.plant, dt, link, velocities)
-            points[(source, link)].append(analyze_point(P, L, steps, op_v, margins))
+            points[(source, link)].append(analyze_point(P, L, steps, op_v, margins,
+                                                        limits[source]))
     return {v: ModuleStability(joint=joint, source=v[0], link=v[1], points=tuple(points[v]))
             for v in todo}
 
