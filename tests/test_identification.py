@@ -177,6 +177,9 @@ def test_calibration_file_round_trip_and_overlay(told_25_percent_stiff, tmp_path
         assert hd.K_fo == f.values["K_fo"]
         assert len(hd.kinematic_error) == len(f.kinematic_error_harmonics())
         assert hd.hysteresis.torque == f.values["hysteresis_torque"]
+        # the drive's load friction, for the rotor-balance blend (the plant's is 0.01)
+        assert hd.load_friction == f.values["drive_load"]
+        assert 0.005 < hd.load_friction < 0.02, (f.joint, hd.load_friction)
     # the plant is untouched
     assert cal.plant == load_config(CONFIG_A).plant
     # an element fitted for one estimator input is refused by a configuration running the

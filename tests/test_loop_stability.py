@@ -463,6 +463,36 @@ def test_a_slow_limit_leaves_the_slow_modes_out_of_radius_and_margins() -> None:
     assert slow ** 1000.0 == pytest.approx(math.exp(0.5), rel=1e-3)
 
 
+def test_the_rotor_balance_blend_is_part_of_the_linearized_law(
+        config_a: tuple[Config, Gains]) -> None:
+    """With ``balance_blend_hz`` the law's state carries the blend's nine filter states, and
+    their block of the linearized law is each filter's own transition matrix (direct form II
+    transposed: first column -a_1..a_3 of H's denominator, ones above the diagonal), the
+    filters not feeding each other; the loop stays stable in every check."""
+    from scipy.signal import bilinear
+
+    cfg = _told_the_plant(config_a[0]).with_overrides(
+        {"controller": {"estimator": {"balance_blend_hz": 5.0}}})
+    g = gains_for(cfg)
+    _, L, _, steps = ls.linearize(cfg, "joint1", g, T0)
+    a = 2 * math.pi * 5.0
+    _, den = bilinear([a ** 3], [1.0, 3 * a, 3 * a * a, a ** 3], fs=1e3)
+    den = den / den[0]
+    F = np.zeros((3, 3))
+    F[:, 0] = -den[1:]
+    F[0, 1] = F[1, 2] = 1.0
+    block = L.A[-9:, -9:]
+    for k in range(3):
+        np.testing.assert_allclose(block[3 * k:3 * k + 3, 3 * k:3 * k + 3], F, atol=1e-6)
+        for m in range(3):
+            if m != k:
+                assert np.abs(block[3 * k:3 * k + 3, 3 * m:3 * m + 3]).max() < 1e-6
+    plain = ls.linearize(_told_the_plant(config_a[0]), "joint1", g, T0)[1]
+    assert L.A.shape[0] == plain.A.shape[0] + 9 and steps.size == L.A.shape[0]
+    res = ls.analyze_module(cfg, "joint1", g, times=[T0], margins=False)
+    assert all(r.stable for r in res.values()), [r.summary() for r in res.values()]
+
+
 def _told_the_plant(cfg: Config, element: bool = True, kinematic: bool = True) -> Config:
     """``cfg`` with each module told its simulated drive's kinematic error and hysteresis
     element (what a perfect ``hdforce identify`` would write)."""

@@ -18,6 +18,10 @@ Two laws share this class (``controller.law``):
 ``paper_literal``
     eq. 45 as printed (with the project's gains): ``u = (v - f̂ - ĥ + e_τ - ω̂) / ĝ - τ̂_c``.
 
+With ``controller.estimator.balance_blend_hz`` > 0, τ̂ is eq. 14's joined below that
+frequency with the rotor's torque balance (:class:`hdforce.rotor_balance.RotorBalanceBlend`),
+everywhere the law reads it.
+
 Both realize the link torque ``u`` through the same inner transmission loop:
 ``τ_m = [u + K_T (u - τ̂) - D δ̇] / N + J_m N a``, saturated at the motor's limit.
 
@@ -46,6 +50,7 @@ from hdforce.gains import Gains
 from hdforce.rbf import RbfCompensator
 from hdforce.rbf_centers import module_rbf_params
 from hdforce.reference import ReferenceLists, ReferencePoint, TaskReference
+from hdforce.rotor_balance import RotorBalanceBlend
 from hdforce.velocity_observer import ModelVelocityObserver, VelocityObserver
 
 FloatArray = NDArray[np.float64]
@@ -263,6 +268,10 @@ class JointModuleLaw:
         self.motor_v_scale = mod.friction.coulomb_velocity_scale * mod.gear_ratio
         self.torque_limit = mod.motor_torque_limit
         self.estimator = TorqueEstimator(mod, ctrl.estimator, config.simulation.control_period)
+        #: the rotor-balance blend of the estimate (None: eq. 14 alone)
+        self.balance = RotorBalanceBlend(mod, ctrl.estimator.balance_blend_hz,
+                                         config.simulation.control_period) \
+            if ctrl.estimator.balance_blend_hz > 0.0 else None
         self.reference = TaskReference(config)
         self.nominal = LocalNominalModel(config, joint)
         self.constraint = make_constraint(config.constraint, config.nominal)
@@ -333,6 +342,8 @@ class JointModuleLaw:
         self.steps = 0
         self.rbf.reset()
         self.estimator.reset()
+        if self.balance is not None:
+            self.balance.reset()
         self.reference.reset()
         self.link_observer.reset()
         self.motor_observer.reset()
@@ -416,6 +427,12 @@ class JointModuleLaw:
         # Torque estimate (eq. 14) with the command in force while the sample was taken.
         est = self.estimator.estimate(sample.motor_angle, q, self.last_motor_torque)
         tau_hat = est.tau
+        if self.balance is not None:
+            if est.flagged:              # nothing to blend: start again on the next valid one
+                self.balance.reset()
+            else:
+                tau_hat = self.balance.update(tau_hat, sample.motor_angle, w_m,
+                                              self.last_motor_torque)
         ref = self.reference.at_lists(t)
         q_d = ref.q_d[i]
         qdot_d = ref.qdot_d[i]

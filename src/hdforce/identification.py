@@ -255,6 +255,8 @@ class DriveFit:
         if "hysteresis_torque" in self.values:
             hd["hysteresis"] = {"torque": self.values["hysteresis_torque"],
                                 "stiffness": self.values["hysteresis_stiffness"]}
+        if "drive_load" in self.values:
+            hd["load_friction"] = self.values["drive_load"]
         return {"harmonic_drive": hd,
                 "friction": {"motor_viscous": self.value("motor_viscous"),
                              "motor_coulomb": self.value("motor_coulomb")}}

@@ -155,6 +155,9 @@ _STATE_STEPS = (1e-7, 1e-8, 1e-6, 1e-7, 1e-6, 1e-5, 1e-4, 1e-6, 1e-3, 1e-3)
 _INPUT_STEPS = (1e-5, 1e-7, 1e-4, 1e-6)          # θ_m, q, θ̇_m, q̇
 #: ... and of a hysteresis element's input filter (HysteresisInput.state), by kind.
 _HYSTERESIS_STEPS = {"link_tracker": (1e-7, 1e-6), "deflection_lowpass": (1e-7,)}
+#: ... and of the rotor-balance blend's filters (RotorBalanceBlend.state): two torque filters
+#: (N·m, link side), then the rotor acceleration's (rad/s², motor side).
+_BALANCE_STEPS = (1e-3,) * 6 + (1.0,) * 3
 _PLANT_SCALES = (1e-7, 1e-6, 1e-5, 1e-4)         # q, q̇, θ_m, θ̇_m
 _COMMAND_SCALE = 1e-6
 
@@ -865,13 +868,16 @@ def law_state(law: JointModuleLaw) -> FloatArray:
     (, h..)]`` (d̂_l: a ``torque`` link observer's unmodelled acceleration, 0 for a tracking
     observer; a_l: the link acceleration the law holds for that observer's next prediction;
     h: a calibrated module's hysteresis-element input filter, :attr:`hdforce.estimator.
-    HysteresisInput.state`: its tracker's (q̂, q̂̇) or its low-pass's output)."""
+    HysteresisInput.state`: its tracker's (q̂, q̂̇) or its low-pass's output; then, with the
+    rotor-balance blend, its nine filter states, :attr:`hdforce.rotor_balance.
+    RotorBalanceBlend.state`)."""
     lo, mo = law.link_observer, law.motor_observer
     hys = law.estimator.hysteresis_input
     return np.array([*law.x_c.tolist(), law.e_int, law.z_tau, lo.angle, lo.velocity,
                      mo.angle, mo.velocity, law.last_motor_torque,
                      lo.disturbance if isinstance(lo, ModelVelocityObserver) else 0.0,
-                     law.link_accel, *(hys.state if hys is not None else ())])
+                     law.link_accel, *(hys.state if hys is not None else ()),
+                     *(law.balance.state if law.balance is not None else ())])
 
 
 def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
@@ -892,14 +898,21 @@ def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
         lo.disturbance = float(s[nc + 7])
     law.link_accel = float(s[nc + 8])
     hys = law.estimator.hysteresis_input
+    k = nc + 9
     if hys is not None:
-        hys.set_state(tuple(float(v) for v in s[nc + 9:]))
+        n_h = len(hys.state)
+        hys.set_state(tuple(float(v) for v in s[k:k + n_h]))
+        k += n_h
+    if law.balance is not None:
+        law.balance.set_state(tuple(float(v) for v in s[k:]))
 
 
 def law_steps(law: JointModuleLaw) -> FloatArray:
     """The finite-difference steps of :func:`law_state`'s entries (its natural scales)."""
     hys = law.estimator.hysteresis_input
     extra = [] if hys is None else list(_HYSTERESIS_STEPS[hys.kind])
+    if law.balance is not None:
+        extra += list(_BALANCE_STEPS)
     return np.array([_STATE_STEPS[0]] * law.nc + list(_STATE_STEPS[1:]) + extra)
 
 
@@ -964,12 +977,18 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
     s0[nc + 4] = theta0 - dt * w0
     s0[nc + 5] = w0
     if hys is not None:      # the element's input filter, settled on the operating angles
-        s0[nc + 9:] = ((op.q - dt * op.qdot, op.qdot) if hys.kind == "link_tracker"
-                       else (theta0 / op.plant.gear_ratio - op.q,))
+        settled = ((op.q - dt * op.qdot, op.qdot) if hys.kind == "link_tracker"
+                   else (theta0 / op.plant.gear_ratio - op.q,))
+        s0[nc + 9:nc + 9 + len(settled)] = settled
     law.estimator.set_element_state(math.nan, 0.0)   # held: the next sample only starts it
     velocities = config.plant.module(joint).encoders.publish_velocity
     y0 = np.array([theta0, op.q, w0, op.qdot] if velocities else [theta0, op.q])
     for _ in range(3):       # τ_prev = the command itself (matters in "command" mode only)
+        if law.balance is not None:      # the blend's filters at rest on the operating inputs
+            probe = copy_law(law)
+            set_law_state(probe, s0)
+            tau_c = probe.estimator.estimate(theta0, op.q, float(s0[nc + 6])).tau
+            s0[-9:] = law.balance.settled_state(tau_c, theta0)
         trial = copy_law(law)
         set_law_state(trial, s0)
         cmd = trial.update(_sample(op.t, y0), dt)

@@ -221,6 +221,13 @@ class EstimatorParams:
         (:func:`hdforce.baseline.fit_step_amplitude`). Config a, calibrated, sets it:
         0.135 -> 0.130 N rms in process; b and c did not gain (docs/calibration.md, "The
         link's friction step in the baseline").
+    balance_blend_hz : float
+        Crossover (Hz) of the rotor-balance blend (:mod:`hdforce.rotor_balance`): below it
+        the torque estimate is the rotor's torque balance (the command, the rotor's
+        acceleration and its calibrated friction), above it eq. 14's; 0 (the default): eq. 14
+        alone. At most a tenth of the control rate. Meant for a calibrated module (it uses
+        the identified rotor friction and ``harmonic_drive.load_friction``); it trusts the
+        motor to apply the commanded torque (docs/calibration.md, "The rotor's balance").
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
@@ -234,6 +241,7 @@ class EstimatorParams:
     hysteresis_tracker_damping: Annotated[float, Gt(0), NUM] = 0.7
     baseline_filter_hz: Annotated[float, Ge(0), NUM] = 1.5
     baseline_friction_step: Annotated[bool, BOOL] = False
+    balance_blend_hz: Annotated[float, Ge(0), NUM] = 0.0
 
 
 @dataclass(frozen=True)

@@ -205,6 +205,12 @@ def parse_config(data: Any, file: str = "<config>") -> Config:
                               f"must be below the Nyquist frequency of the control period "
                               f"({nyquist:g} Hz for simulation.control_period "
                               f"{simulation.control_period:g} s), got {bw:g} Hz")
+    blend = controller.estimator.balance_blend_hz
+    if blend > 0.2 * nyquist:
+        raise ConfigError(file, "controller.estimator.balance_blend_hz",
+                          f"must be at most a tenth of the control rate ({0.2 * nyquist:g} Hz "
+                          f"for simulation.control_period {simulation.control_period:g} s), "
+                          f"got {blend:g} Hz")
     if plant.modules[0].mounting != "serial":
         raise ConfigError(file, "plant.modules[0].mounting",
                           "the first module is on the base: use serial")
@@ -229,7 +235,7 @@ def _robot(data: Any, file: str, key: str) -> RobotParams:
         seen.add(mod.name)
         _check_transmission(mod.transmission, file, f"{where}.transmission")
         if key == "plant":
-            for name in ("kinematic_error", "hysteresis"):
+            for name in ("kinematic_error", "hysteresis", "load_friction"):
                 if name in _raw_harmonic_drive(data, i):
                     raise ConfigError(file, f"{where}.harmonic_drive.{name}",
                                       f"is what a controller is told (nominal); the simulated "

@@ -104,6 +104,12 @@ class HarmonicDriveParams:
         The Dahl element the estimator runs in parallel with the spring (``nominal`` only,
         from a calibration); torque 0 (the default) for none. The simulated drive's own is
         ``transmission.hysteresis``.
+    load_friction : float
+        The drive's load-dependent friction on the wave generator, μ of
+        ``μ |τ| / N · tanh(ω_m / (N v_s))`` (dimensionless; ``nominal`` only, from a
+        calibration, the fit's ``drive_load``); used by the rotor-balance blend
+        (``controller.estimator.balance_blend_hz``, :mod:`hdforce.rotor_balance`). The
+        simulated drive's own is ``transmission.friction.load``.
     """
 
     __pydantic_config__: ClassVar[ConfigDict] = FORBID
@@ -115,6 +121,7 @@ class HarmonicDriveParams:
     kinematic_error: Annotated[tuple[KinematicHarmonic, ...],
                                sequence("harmonics", MAX_KINEMATIC_HARMONICS)] = ()
     hysteresis: HysteresisParams = field(default_factory=HysteresisParams)
+    load_friction: Annotated[float, Ge(0), Lt(1), NUM] = 0.0
 
     @property
     def paper_law_only(self) -> bool:
