@@ -874,8 +874,8 @@ def baseline_from_record(config: Config, record: RunRecord, key: str) -> FreeSpa
     """τ_free per joint over time from a free-space run's telemetry (the modules' own τ̂);
     the joints whose estimator was told a calibrated drive (a kinematic error or a hysteresis
     element) through the
-    zero-phase low-pass ``controller.estimator.baseline_filter_hz``, which keeps their link's
-    Coulomb friction step unless ``baseline_friction_step`` is false
+    zero-phase low-pass ``controller.estimator.baseline_filter_hz``, which, with
+    ``baseline_friction_step``, keeps their link's Coulomb friction step out of the filter
     (:meth:`FreeSpaceBaseline.low_passed`, :func:`coulomb_step_shapes`;
     docs/calibration.md)."""
     ok = np.all(np.isfinite(record.tau_hat), axis=1)
