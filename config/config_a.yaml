@@ -105,10 +105,12 @@ controller:
   # Calibrated, the force error at the links' velocity reversals came from the free-space
   # baseline's 1.5 Hz filter, which smeared the link's Coulomb flip over ~0.3 s, and from a
   # force integral too slow for joint2's kinematic error at 2-10 Hz: the step kept and the
-  # integral 3x faster, 0.135 -> 0.107 N rms in process (docs/calibration.md, "The link's
-  # friction step in the baseline"). The price, in `hdforce gains --calibration`: joint2's
-  # micro-motion gain margin at ~160 Hz, 2.48 -> 2.19 dB on the plant's parameters (0.89 ->
-  # 0.32 dB on the nominal ones, which have no drive damping). Config b and c did not gain.
+  # integral twice as fast, 0.135 -> 0.112 N rms in process (docs/calibration.md, "The link's
+  # friction step in the baseline"). 150 1/s gave 0.107 N but ran away with the paper's
+  # tau_g = command (11.6 N) and doubled the data-sheet position error; 100 1/s gives 1.26 N
+  # there. The price, in `hdforce gains --calibration`: joint2's micro-motion gain margin at
+  # ~160 Hz, 2.48 -> 2.38 dB on the plant's parameters (0.89 -> 0.69 dB on the nominal ones,
+  # which have no drive damping). Config b and c did not gain.
   estimator: {baseline_friction_step: true}
-  force: {integral_gain: 150.0}
+  force: {integral_gain: 100.0}
   transmission: {torque_gain: 2.0, damping: 150.0}

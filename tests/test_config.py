@@ -42,7 +42,7 @@ def test_paper_configurations_load() -> None:
     # two settings a has and b and c have not
     assert a.controller.estimator.baseline_friction_step
     assert not b.controller.estimator.baseline_friction_step
-    assert a.controller.force.integral_gain == 3.0 * b.controller.force.integral_gain
+    assert a.controller.force.integral_gain == 2.0 * b.controller.force.integral_gain
     a_shared = dataclasses.replace(a.controller, estimator=b.controller.estimator,
                                    force=b.controller.force)
     assert dataclasses.replace(
