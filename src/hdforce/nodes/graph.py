@@ -709,9 +709,17 @@ def _run_graph(opts: RunOptions) -> RunResult:
             if opts.probe is not None:
                 opts.probe(monitor)
             progress.update(max(0, monitor.last_clock_ns) / NS_PER_S)
-        # Drain what is still in flight.
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:
+        # Drain what is still in flight: at least DRAIN_S, and across processes until the
+        # bridge's final /sim/status (the only one with its latency histogram) is in, up to
+        # DRAIN_MAX_S. Under a 1,000 msg/s flood of a joint's encoder topics the runner once
+        # stopped after 0.5 s with the status of 867 of the run's 1,001 cycles
+        # (tests/test_faults_hostile.py).
+        t0 = time.monotonic()
+        while True:
+            waited = time.monotonic() - t0
+            final = bridge is not None or "latency_histogram" in monitor.status
+            if waited >= DRAIN_MAX_S or (waited >= DRAIN_S and final):
+                break
             executor.spin_once(timeout_sec=0.02)
         progress.done()
         if bridge is not None and bridge.failure:
@@ -826,6 +834,11 @@ def _int(value: str | None) -> int:
 
 # ---------------------------------------------------------------------------------------------
 # Free-space baseline (eq. 15)
+
+#: After the bridge stops, the runner keeps dispatching messages for at least this long (s) ...
+DRAIN_S = 0.5
+#: ... and, across processes, until the bridge's final status has come, at most this long (s).
+DRAIN_MAX_S = 3.0
 
 _SIM_SOURCES = ("model.py", "passive.c", "passive.py", "physics.py")
 _LAW_SOURCES = ("control_law.py", "estimator.py", "baseline.py", "rbf.py", "rbf_centers.py",
