@@ -553,26 +553,13 @@ def hysteresis_stiffness(mod: ModuleParams, source: Source) -> float:
     return float(h.stiffness) if h.torque > 0.0 else 0.0
 
 
-def micro_motion_dwell(config: Config, joint: str, source: Source,
-                       baseline: FreeSpaceBaseline | None, step: float = 0.01) -> float:
-    """The longest time (s) the module's drive stays in micro-motion along one task period;
-    inf when it never leaves it (a held joint).
-
-    The drive is in micro-motion while its deflection moves by less than its hysteresis
-    element's loop width ``2 τ_h / σ_h`` (32 µrad for 0.8 N·m and 5·10⁴ N·m/rad): a
-    transmitted torque that varies by less than ``2 τ_h K_s / σ_h``, with K_s the flexspline's
-    stiffest slope along the task, ``K_fo (1 + (C_f τ_max)²)`` (eq. 9; a larger band, a longer
-    time). The torque is the nominal model's along the task, ``τ_free - J_Φ,i f_d``
-    (``baseline``: :func:`free_space_baseline`; without one, no force), from the end of the
-    smooth start over one period (:func:`task_times`); the result is the longest window of it
-    whose range is within the band. ``source`` chooses the element (:func:`hysteresis_stiffness`):
-    0 (no element) gives 0.
-    """
-    robot = _robot(config, source)
-    mod = robot.module(joint)
-    h = mod.transmission.hysteresis if _base(source) == "plant" else mod.harmonic_drive.hysteresis
-    if not h.torque > 0.0:
-        return 0.0
+def task_torque(config: Config, joint: str, baseline: FreeSpaceBaseline | None,
+                step: float = 0.01) -> FloatArray:
+    """The module's transmitted torque in the nominal model along one task period (N·m),
+    every ``step`` s from the end of the smooth start (:func:`task_times`'s period):
+    ``τ_free - J_Φ,i f_d`` with ``baseline`` (:func:`free_space_baseline`), 0 without one. The
+    task reference is walked from t = 0 so that an on_constraint module follows its branch
+    as the law does."""
     times = task_times(config)
     period = (times[1] - times[0]) * len(times)
     t0 = float(config.task.smooth_start)
@@ -581,45 +568,73 @@ def micro_motion_dwell(config: Config, joint: str, source: Source,
     walker = TaskReference(config)
     tau = np.zeros(grid.size)
     t = 0.0
-    while t + step < t0:            # walk the on_constraint branch as the law does
+    while t + step < t0:
         t += step
         walker.at_lists(t)
+    if baseline is None:
+        return tau
+    col = baseline.index(joint)
     for k, tk in enumerate(grid.tolist()):
         r = walker.at_lists(tk)
-        free = baseline.at(baseline.index(joint), tk) if baseline is not None else 0.0
-        tau[k] = free - (float(r.J_phi[i]) * float(r.f_d) if baseline is not None else 0.0)
-    hd = mod.harmonic_drive
-    k_s = hd.K_fo * (1.0 + (hd.C_f * float(np.max(np.abs(tau)))) ** 2)
-    band = 2.0 * h.torque * k_s / h.stiffness
-    # the longest window [a, b] with max - min <= band (two pointers, monotonic deques)
+        tau[k] = baseline.at(col, tk) - float(r.J_phi[i]) * float(r.f_d)
+    return tau
+
+
+def _longest_window_within(values: FloatArray, band: float) -> int:
+    """The most sample steps b - a of a window values[a..b] whose max - min is <= ``band``
+    (two pointers with monotonic deques, O(n))."""
     best = 0
     lo_q: collections.deque[int] = collections.deque()
     hi_q: collections.deque[int] = collections.deque()
     a = 0
-    for b in range(tau.size):
-        while lo_q and tau[lo_q[-1]] >= tau[b]:
+    for b in range(values.size):
+        while lo_q and values[lo_q[-1]] >= values[b]:
             lo_q.pop()
         lo_q.append(b)
-        while hi_q and tau[hi_q[-1]] <= tau[b]:
+        while hi_q and values[hi_q[-1]] <= values[b]:
             hi_q.pop()
         hi_q.append(b)
-        while tau[hi_q[0]] - tau[lo_q[0]] > band:
+        while values[hi_q[0]] - values[lo_q[0]] > band:
             a += 1
             if lo_q[0] < a:
                 lo_q.popleft()
             if hi_q[0] < a:
                 hi_q.popleft()
         best = max(best, b - a)
-    if best == tau.size - 1:
-        return math.inf
-    return best * step
+    return best
+
+
+def micro_motion_dwell(config: Config, joint: str, source: Source,
+                       baseline: FreeSpaceBaseline | None, step: float = 0.01,
+                       torque: FloatArray | None = None) -> float:
+    """The longest time (s) the module's drive stays in micro-motion along one task period;
+    inf when it never leaves it (a held joint).
+
+    The drive is in micro-motion while its deflection moves by less than its hysteresis
+    element's loop width ``2 τ_h / σ_h`` (32 µrad for 0.8 N·m and 5·10⁴ N·m/rad): a
+    transmitted torque that varies by less than ``2 τ_h K_s / σ_h``, with K_s the flexspline's
+    stiffest slope along the task, ``K_fo (1 + (C_f τ_max)²)`` (eq. 9; a larger band, a longer
+    time). The torque is :func:`task_torque` (``torque``, when given, is it, sampled every
+    ``step`` s); the result is the longest window of it whose range is within the band.
+    ``source`` chooses the element (:func:`hysteresis_stiffness`): 0 (no element) gives 0.
+    """
+    mod = _robot(config, source).module(joint)
+    h = mod.transmission.hysteresis if _base(source) == "plant" else mod.harmonic_drive.hysteresis
+    if not h.torque > 0.0:
+        return 0.0
+    tau = task_torque(config, joint, baseline, step) if torque is None else torque
+    hd = mod.harmonic_drive
+    k_s = hd.K_fo * (1.0 + (hd.C_f * float(np.max(np.abs(tau)))) ** 2)
+    best = _longest_window_within(tau, 2.0 * h.torque * k_s / h.stiffness)
+    return math.inf if best == tau.size - 1 else best * step
 
 
 def micro_motion_slow_limit(config: Config, joint: str, source: Source,
-                            baseline: FreeSpaceBaseline | None) -> float:
+                            baseline: FreeSpaceBaseline | None,
+                            torque: FloatArray | None = None) -> float:
     """The frequency (Hz) under which a ``*_micro`` check leaves a mode to the large-motion
     checks: ``1 / micro_motion_dwell``, 0 for a drive that stays in micro-motion (a held
-    joint) or a non-micro source.
+    joint) or a non-micro source. ``torque``: :func:`task_torque`, when already computed.
 
     The micro-motion linearization holds only while the drive stays within its element's
     loop (:func:`micro_motion_dwell`). A mode whose natural period is longer than that does
@@ -630,7 +645,7 @@ def micro_motion_slow_limit(config: Config, joint: str, source: Source,
     """
     if not _micro(source):
         return 0.0
-    dwell = micro_motion_dwell(config, joint, source, baseline)
+    dwell = micro_motion_dwell(config, joint, source, baseline, torque=torque)
     if not dwell > 0.0 or math.isinf(dwell):
         return 0.0
     return 1.0 / dwell
@@ -1314,8 +1329,10 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     def view(source: Source) -> ElementView:
         return element_view(source) if told_element else "held"
 
-    limits = {src: micro_motion_slow_limit(config, joint, src, baseline)
-              for src in {src for src, _ in todo}}
+    micro = {src for src, _ in todo if _micro(src)}
+    torque = task_torque(config, joint, baseline) if micro else None   # once per module
+    limits = {src: micro_motion_slow_limit(config, joint, src, baseline, torque)
+              for src, _ in todo}
     for ref, warm in walked:
         laws = {v: _linearized_law(config, joint, gains, baseline, ref, warm, constrained, v)
                 for v in sorted({view(src) for src, _ in todo})}
