@@ -98,4 +98,11 @@ controller:
   # tracking observer passed on to the inner loop's damping (150 N·m·s/rad × 3.4e-3 rad/s),
   # falls about 10x (docs/calibration.md, "The model-based link observer").
   velocity_observer: {link_bandwidth: 35.0, link_input: torque, motor_bandwidth: 300.0}
+  # In contact the constraint holds joint2's link still (within 1e-5 rad), so a calibrated
+  # joint2's hysteresis element can take the link angle through a 5 Hz tracker instead of
+  # the 20 Hz one, whose noise relaxed the element towards the centre of its loop: joint2's
+  # estimate 1.75 -> 0.84 % of peak, force 0.089 -> 0.075 N rms in process. The law switches
+  # back when contact is lost: on a free link the slow tracker makes the micro-motion loop
+  # unstable at ~29 Hz (docs/calibration.md, "A link the constraint holds").
+  estimator: {held_tracker_hz: 5.0}
   transmission: {torque_gain: 2.0, damping: 150.0}

@@ -43,7 +43,12 @@ def test_paper_configurations_load() -> None:
     assert a.controller.estimator.baseline_friction_step
     assert not b.controller.estimator.baseline_friction_step
     assert a.controller.force.integral_gain == 2.0 * b.controller.force.integral_gain
-    a_shared = dataclasses.replace(a.controller, estimator=b.controller.estimator,
+    # and for b's held link's tracker (its joint2, which the constraint holds; a and c have
+    # none: docs/calibration.md, "A link the constraint holds")
+    assert b.controller.estimator.held_tracker_hz == 5.0
+    assert a.controller.estimator.held_tracker_hz == c.controller.estimator.held_tracker_hz == 0
+    b_estimator = dataclasses.replace(b.controller.estimator, held_tracker_hz=0.0)
+    a_shared = dataclasses.replace(a.controller, estimator=b_estimator,
                                    force=b.controller.force)
     assert dataclasses.replace(
         c.controller, velocity_observer=dataclasses.replace(
@@ -52,7 +57,8 @@ def test_paper_configurations_load() -> None:
     assert a.plant.module("joint2").mounting == "base"
     assert b.plant.module("joint2").mounting == "serial"
     assert a.constraint.type == "line" and b.constraint.type == "joint_cosine"
-    assert a_shared == b.controller  # otherwise one set of controller parameters for all
+    # otherwise one set of controller parameters for all
+    assert a_shared == dataclasses.replace(b.controller, estimator=b_estimator)
     # realistic by default: the controllers are told the data sheet, not the plant
     for cfg in (a, b, c):
         assert cfg.nominal != cfg.plant

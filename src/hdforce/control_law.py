@@ -22,6 +22,10 @@ With ``controller.estimator.balance_blend_hz`` > 0, τ̂ is eq. 14's joined belo
 frequency with the rotor's torque balance (:class:`hdforce.rotor_balance.RotorBalanceBlend`),
 everywhere the law reads it.
 
+With ``controller.estimator.held_tracker_hz`` > 0, the module whose link the constraint holds
+still drives its hysteresis element from a slower link tracker while it is in contact, as its
+own constraint-torque estimate says (:func:`contact_update`).
+
 Both realize the link torque ``u`` through the same inner transmission loop:
 ``τ_m = [u + K_T (u - τ̂) - D δ̇] / N + J_m N a``, saturated at the motor's limit.
 
@@ -54,6 +58,61 @@ from hdforce.rotor_balance import RotorBalanceBlend
 from hdforce.velocity_observer import ModelVelocityObserver, VelocityObserver
 
 FloatArray = NDArray[np.float64]
+
+
+#: In contact when the constraint-torque estimate reaches this fraction of the desired one ...
+CONTACT_ENTER = 0.6
+#: ... and out of contact when it falls below this one (the band keeps noise from toggling it).
+CONTACT_LEAVE = 0.4
+#: Below this desired constraint torque (N·m, link side) no contact is claimed: about ten
+#: times a calibrated estimate's sample-to-sample noise, so that the ratio's noise stays well
+#: inside the band (at 0.05 N·m config b toggled 23 times while its force ramped up).
+CONTACT_MIN_TORQUE = 0.5
+#: A link the constraint holds stays this close to its reference (rad): config b's joint2
+#: within 1e-5 rad (about two counts of its encoder) in contact. Without the surface the same
+#: force control pushed it 0.09 rad away, and the torque alone had looked like contact 16 %
+#: of the time: the position loop's reaction stood in for the surface's.
+CONTACT_MAX_ERROR = 1e-3
+
+
+def contact_update(in_contact: bool, tau_c_hat: float, tau_d: float,
+                   position_error: float) -> bool:
+    """Whether a module whose link the constraint holds is in contact after this sample,
+    from its own estimates.
+
+    In contact while its link stays within :data:`CONTACT_MAX_ERROR` of its reference and
+    the estimated constraint torque τ̂_c has the desired one's sign and at least
+    :data:`CONTACT_ENTER` of its size; it stays so until the ratio τ̂_c / τ_d falls below
+    :data:`CONTACT_LEAVE` (or the link moves off). Never with ``|τ_d|`` under
+    :data:`CONTACT_MIN_TORQUE` N·m or a non-finite input.
+
+    Parameters
+    ----------
+    in_contact : bool
+        The state before this sample.
+    tau_c_hat, tau_d : float
+        Estimated and desired constraint torque (N·m, link side), eqs. 15 and 18.
+    position_error : float
+        The link's measured angle minus its reference (rad).
+    """
+    if not (abs(tau_d) >= CONTACT_MIN_TORQUE and math.isfinite(tau_c_hat)
+            and abs(position_error) <= CONTACT_MAX_ERROR):
+        return False
+    ratio = tau_c_hat / tau_d
+    return ratio >= (CONTACT_LEAVE if in_contact else CONTACT_ENTER)
+
+
+def has_held_tracker(config: Config, joint: str) -> bool:
+    """Whether module ``joint``'s law, in contact, runs the held link's tracker: the
+    constraint holds its link still (``Constraint.held_joint``), its nominal drive has a
+    hysteresis element driven by ``link_tracker`` and ``controller.estimator.
+    held_tracker_hz`` > 0."""
+    est = config.controller.estimator
+    if not (est.held_tracker_hz > 0.0 and est.hysteresis_input == "link_tracker"
+            and config.nominal.module(joint).harmonic_drive.hysteresis.torque > 0.0):
+        return False
+    constraint = make_constraint(config.constraint, config.nominal)
+    return constraint.active and constraint.held_joint == config.nominal.index(joint)
 
 
 @dataclass(frozen=True)
@@ -267,14 +326,18 @@ class JointModuleLaw:
         self.motor_coulomb = mod.friction.motor_coulomb
         self.motor_v_scale = mod.friction.coulomb_velocity_scale * mod.gear_ratio
         self.torque_limit = mod.motor_torque_limit
-        self.estimator = TorqueEstimator(mod, ctrl.estimator, config.simulation.control_period)
+        self.constraint = make_constraint(config.constraint, config.nominal)
+        # In contact, the link of the joint the constraint holds still gets the element's
+        # slower tracker (controller.estimator.held_tracker_hz), switched by contact_update.
+        self.estimator = TorqueEstimator(
+            mod, ctrl.estimator, config.simulation.control_period,
+            held_link=baseline is not None and has_held_tracker(config, joint))
         #: the rotor-balance blend of the estimate (None: eq. 14 alone)
         self.balance = RotorBalanceBlend(mod, ctrl.estimator.balance_blend_hz,
                                          config.simulation.control_period) \
             if ctrl.estimator.balance_blend_hz > 0.0 else None
         self.reference = TaskReference(config)
         self.nominal = LocalNominalModel(config, joint)
-        self.constraint = make_constraint(config.constraint, config.nominal)
         self.baseline = baseline
         self.baseline_index = baseline.index(joint) if baseline is not None else -1
         self.force_control = baseline is not None and self.constraint.active
@@ -468,6 +531,9 @@ class JointModuleLaw:
             tau_d = self.constraint.jacobian_float(ref_q)[i] * f_d
             tau_c_hat = self.baseline.at(self.baseline_index, t) - tau_hat
             e_tau = tau_c_hat - tau_d          # eq. 46
+            hys = self.estimator.hysteresis_input
+            if hys is not None and hys.has_held_tracker:
+                hys.select_held(contact_update(hys.held, tau_c_hat, tau_d, e))
         if self.law == "project":
             a = qddot_d + v
             u = (a - f_hat - h_hat - omega_hat) / g_hat

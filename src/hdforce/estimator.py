@@ -88,35 +88,92 @@ class HysteresisInput:
     runs this class; the identification (:mod:`hdforce.identification`) runs it for
     ``deflection_lowpass`` and fits the tracker's element on the zero-phase deflection.
 
+    A link that the constraint holds still while in contact (config b's joint2) can have its
+    angle filtered much more: ``held_tracker_hz`` > 0 runs a second, slower tracker alongside,
+    which :meth:`select_held` switches the output to (the law does, while its force estimate
+    says it is in contact). On a free link the slower tracker lags the link's vibration, and
+    the element then destabilizes the loop (docs/calibration.md, "A link the constraint
+    holds").
+
     Parameters
     ----------
     params : EstimatorParams
     gear_ratio : float
     period : float
         Sample period (s).
+    held_tracker_hz : float, optional
+        Natural frequency (Hz) of the held link's tracker (damping
+        ``hysteresis_tracker_damping``); 0 (the default): none.
     """
 
-    def __init__(self, params: EstimatorParams, gear_ratio: float, period: float) -> None:
+    def __init__(self, params: EstimatorParams, gear_ratio: float, period: float, *,
+                 held_tracker_hz: float = 0.0) -> None:
         if not period > 0.0:
             raise ValueError(f"the sample period must be > 0, got {period}")
+        if not held_tracker_hz >= 0.0:
+            raise ValueError(f"held_tracker_hz must be >= 0, got {held_tracker_hz}")
         self.kind = params.hysteresis_input
         self.gear_ratio = float(gear_ratio)
         self.period = float(period)
         self._alpha = math.exp(-2.0 * math.pi * params.hysteresis_filter_hz * period)
         self._tracker = VelocityObserver(params.hysteresis_tracker_hz,
                                          params.hysteresis_tracker_damping)
+        #: the slower tracker of a link the constraint holds (None: none); see select_held
+        self._held_tracker = VelocityObserver(held_tracker_hz, params.hysteresis_tracker_damping) \
+            if held_tracker_hz > 0.0 and self.kind == "link_tracker" else None
+        self._use_held = False
+        self._offset = 0.0
         self._y = math.nan
 
     def reset(self) -> None:
-        """Forget the filter's state (the next sample starts it)."""
+        """Forget the filter's state (the next sample starts it); back to the regular tracker."""
         self._tracker.reset()
+        if self._held_tracker is not None:
+            self._held_tracker.reset()
+        self._use_held = False
+        self._offset = 0.0
         self._y = math.nan
+
+    @property
+    def has_held_tracker(self) -> bool:
+        """True when a slower tracker for a held link runs alongside the regular one."""
+        return self._held_tracker is not None
+
+    @property
+    def held(self) -> bool:
+        """True while the element's input uses the held link's tracker."""
+        return self._use_held
+
+    def select_held(self, held: bool) -> None:
+        """Drive the element from the held link's tracker (``True``) or the regular one.
+
+        Both trackers run at every sample, so the switch needs no start-up; the output is
+        shifted by the two trackers' present difference, so that the element sees no step at
+        the switch (it reads only the input's increments). Without a held tracker, selecting
+        it is an error.
+        """
+        h = self._held_tracker
+        if h is None:
+            if held:
+                raise ValueError("no held-link tracker (held_tracker_hz is 0)")
+            return
+        if held == self._use_held:
+            return
+        if h.initialized and self._tracker.initialized:
+            new, old = (h, self._tracker) if held else (self._tracker, h)
+            self._offset += new.angle - old.angle
+        self._use_held = held
 
     def update(self, motor_angle: float, link_angle: float) -> float:
         """The element's input (rad) at this sample of ``theta_m`` and ``q`` (rad)."""
         if self.kind == "link_tracker":
             self._tracker.update(link_angle, self.period)
-            return motor_angle / self.gear_ratio - self._tracker.angle
+            h = self._held_tracker
+            if h is None:
+                return motor_angle / self.gear_ratio - self._tracker.angle
+            h.update(link_angle, self.period)
+            q_hat = h.angle if self._use_held else self._tracker.angle
+            return motor_angle / self.gear_ratio - q_hat + self._offset
         delta = motor_angle / self.gear_ratio - link_angle
         if math.isnan(self._y):
             self._y = delta
@@ -126,11 +183,16 @@ class HysteresisInput:
 
     @property
     def state(self) -> tuple[float, ...]:
-        """The filter's state: the tracker's (q̂, q̂̇) (rad, rad/s) for ``link_tracker``, the
-        low-pass output (rad) for ``deflection_lowpass``; NaNs before the first sample."""
+        """The filter's state: the tracker's (q̂, q̂̇) (rad, rad/s) for ``link_tracker``, then
+        the held link's tracker's (q̂, q̂̇) when there is one; the low-pass output (rad) for
+        ``deflection_lowpass``; NaNs before the first sample. (The selection and the
+        switch's offset are not in it: they are held.)"""
         if self.kind == "link_tracker":
-            t = self._tracker
-            return (t.angle, t.velocity) if t.initialized else (math.nan, math.nan)
+            out: tuple[float, ...] = ()
+            for t in (self._tracker, self._held_tracker):
+                if t is not None:
+                    out += (t.angle, t.velocity) if t.initialized else (math.nan, math.nan)
+            return out
         return (self._y,)
 
     def set_state(self, values: tuple[float, ...]) -> None:
@@ -140,11 +202,15 @@ class HysteresisInput:
             raise ValueError(f"{self.kind} has {len(self.state)} state values, got "
                              f"{len(values)}")
         if any(math.isnan(v) for v in values):
+            held = self._use_held
             self.reset()
+            self._use_held = held
             return
         if self.kind == "link_tracker":
-            self._tracker.initialized = True
-            self._tracker.angle, self._tracker.velocity = (float(v) for v in values)
+            trackers = [t for t in (self._tracker, self._held_tracker) if t is not None]
+            for k, t in enumerate(trackers):
+                t.initialized = True
+                t.angle, t.velocity = float(values[2 * k]), float(values[2 * k + 1])
         else:
             self._y = float(values[0])
 
@@ -201,6 +267,11 @@ class TorqueEstimator:
     period : float, optional
         Sample period (s) of the calls to :meth:`estimate`; required when the module's
         nominal drive has a hysteresis element.
+    held_link : bool, optional
+        The constraint holds this module's link still while in contact: its element's input
+        also runs the slower tracker ``params.held_tracker_hz`` (when > 0), which
+        :meth:`HysteresisInput.select_held` switches to (the joint-module law does, in
+        contact).
 
     Attributes
     ----------
@@ -213,7 +284,7 @@ class TorqueEstimator:
     """
 
     def __init__(self, module: ModuleParams, params: EstimatorParams,
-                 period: float | None = None) -> None:
+                 period: float | None = None, *, held_link: bool = False) -> None:
         if not 0.0 < params.saturation_fraction < 1.0:
             raise ValueError(f"saturation_fraction must be in (0, 1), got "
                              f"{params.saturation_fraction}")
@@ -244,7 +315,9 @@ class TorqueEstimator:
             if period is None or not period > 0.0:
                 raise ValueError("a hysteresis element needs the sample period")
             self._hys_rate = float(hd.hysteresis.stiffness) / self._hys_torque
-            self._hys_input = HysteresisInput(params, module.gear_ratio, period)
+            self._hys_input = HysteresisInput(
+                params, module.gear_ratio, period,
+                held_tracker_hz=params.held_tracker_hz if held_link else 0.0)
         self._hys_in = math.nan
         self._z = 0.0
         self._spring_centre = math.nan

@@ -128,7 +128,7 @@ from numpy.typing import NDArray
 from hdforce.baseline import FreeSpaceBaseline
 from hdforce.config import Config, KinematicHarmonic, ModuleParams, RobotParams
 from hdforce.constraints import make_constraint
-from hdforce.control_law import JointModuleLaw, ModuleSample
+from hdforce.control_law import JointModuleLaw, ModuleSample, has_held_tracker
 from hdforce.dynamics import ChainDynamics
 from hdforce.gains import Gains
 from hdforce.harmonic_drive import Compliance
@@ -925,7 +925,8 @@ def set_law_state(law: JointModuleLaw, s: FloatArray) -> None:
 def law_steps(law: JointModuleLaw) -> FloatArray:
     """The finite-difference steps of :func:`law_state`'s entries (its natural scales)."""
     hys = law.estimator.hysteresis_input
-    extra = [] if hys is None else list(_HYSTERESIS_STEPS[hys.kind])
+    extra = [] if hys is None else \
+        list(_HYSTERESIS_STEPS[hys.kind]) * (2 if hys.has_held_tracker else 1)
     if law.balance is not None:
         extra += list(_BALANCE_STEPS)
     return np.array([_STATE_STEPS[0]] * law.nc + list(_STATE_STEPS[1:]) + extra)
@@ -958,9 +959,14 @@ def _sample(t: float, y: FloatArray) -> ModuleSample:
 
 def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline | None,
            op: OperatingPoint, ref_warm: TaskReference | None = None,
-           element: ElementView = "held"
+           element: ElementView = "held", contact: bool = False
            ) -> tuple[JointModuleLaw, FloatArray, FloatArray]:
     """A law placed at the operating point: (law, state s_0, input y_0).
+
+    ``contact`` selects, for a module with a held link's tracker
+    (:func:`hdforce.control_law.has_held_tracker`), the tracker its law drives the element
+    with: the held one in contact (the check of a locked link), the regular one when contact
+    is lost (a free link); it is ignored for any other module.
 
     ``element`` (:data:`ElementView`): a calibrated hysteresis element is held (its state
     reset to z = 0 with no previous input, so that it does not move: only its being constant
@@ -992,9 +998,12 @@ def law_at(config: Config, joint: str, gains: Gains, baseline: FreeSpaceBaseline
     s0[nc + 4] = theta0 - dt * w0
     s0[nc + 5] = w0
     if hys is not None:      # the element's input filter, settled on the operating angles
-        settled = ((op.q - dt * op.qdot, op.qdot) if hys.kind == "link_tracker"
+        settled = ((op.q - dt * op.qdot, op.qdot) * (2 if hys.has_held_tracker else 1)
+                   if hys.kind == "link_tracker"
                    else (theta0 / op.plant.gear_ratio - op.q,))
         s0[nc + 9:nc + 9 + len(settled)] = settled
+        if hys.has_held_tracker:     # in contact (a locked link) or not (a free one)
+            hys.select_held(contact)
     law.estimator.set_element_state(math.nan, 0.0)   # held: the next sample only starts it
     velocities = config.plant.module(joint).encoders.publish_velocity
     y0 = np.array([theta0, op.q, w0, op.qdot] if velocities else [theta0, op.q])
@@ -1249,10 +1258,11 @@ VARIANTS: tuple[Variant, ...] = (("nominal", "free"), ("nominal", "locked"), ("p
 
 def _linearized_law(config: Config, joint: str, gains: Gains,
                     baseline: FreeSpaceBaseline | None, ref: ReferencePoint,
-                    warm: TaskReference, constrained: bool, element: ElementView = "held"
+                    warm: TaskReference, constrained: bool, element: ElementView = "held",
+                    contact: bool = False
                     ) -> tuple[StateSpace, OperatingPoint, FloatArray, bool]:
     op = operating_point(config, joint, ref, source="nominal", force_control=constrained)
-    law, s0, y0 = law_at(config, joint, gains, baseline, op, warm, element)
+    law, s0, y0 = law_at(config, joint, gains, baseline, op, warm, element, contact)
     L = linearize_law(law, s0, y0, ref.t, config.simulation.control_period)
     return L, op, law_steps(law), y0.size == 4
 
@@ -1278,7 +1288,8 @@ def linearize(config: Config, joint: str, gains: Gains, t: float, *,
     baseline = free_space_baseline(config, t + 1.0) if constrained else None
     ((ref, warm),) = references(config, [t])
     L, op, steps, velocities = _linearized_law(config, joint, gains, baseline, ref, warm,
-                                               constrained, element_view(source))
+                                               constrained, element_view(source),
+                                               link == "locked")
     op_v = op if source == "nominal" else operating_point(
         config, joint, ref, source=source, force_control=constrained)
     P = discrete_plant(op_v.plant, config.simulation.control_period, link, velocities)
@@ -1318,6 +1329,14 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     walked = references(config, ts)
     held = constrained and any(abs(float(r.J_phi[i])) > 1e-9 for r, _ in walked)
     same_plant = config.plant == config.nominal
+    # A module whose law switches to a held link's tracker in contact: its micro-motion
+    # checks with the link held as well (the law in contact), beside the free-link ones
+    # (the law after contact is lost).
+    held_tracker = constrained and has_held_tracker(config, joint)
+    if held_tracker:
+        variants = list(variants) + [(src, "locked") for src, link in variants
+                                     if _micro(src) and link == "free"
+                                     and (src, "locked") not in variants]
     todo = [v for v in variants if (v[1] == "free" or held)
             and not (v[0] == "plant" and same_plant)
             and not (_micro(v[0]) and hysteresis_stiffness(
@@ -1333,11 +1352,15 @@ def analyze_module(config: Config, joint: str, gains: Gains, *,
     torque = task_torque(config, joint, baseline) if micro else None   # once per module
     limits = {src: micro_motion_slow_limit(config, joint, src, baseline, torque)
               for src, _ in todo}
+    def key(source: Source, link: LinkModel) -> tuple[ElementView, bool]:
+        return view(source), held_tracker and link == "locked"
+
     for ref, warm in walked:
-        laws = {v: _linearized_law(config, joint, gains, baseline, ref, warm, constrained, v)
-                for v in sorted({view(src) for src, _ in todo})}
+        laws = {k: _linearized_law(config, joint, gains, baseline, ref, warm, constrained,
+                                   k[0], k[1])
+                for k in sorted({key(src, link) for src, link in todo})}
         for source, link in todo:
-            L, op, steps, velocities = laws[view(source)]
+            L, op, steps, velocities = laws[key(source, link)]
             op_v = op if source == "nominal" else operating_point(
                 config, joint, ref, source=source, force_control=constrained)
             P = discrete_plant(op_v.plant, dt, link, velocities)

@@ -200,6 +200,15 @@ class EstimatorParams:
         ``deflection_lowpass``: the low-pass's cutoff (Hz).
     hysteresis_tracker_hz, hysteresis_tracker_damping : float
         ``link_tracker``: the tracking filter's natural frequency (Hz) and damping ratio.
+    held_tracker_hz : float
+        ``link_tracker``: in contact, the tracker (Hz) of the module whose link the constraint
+        holds still (``constraint.type: joint_cosine``, config b's joint2); 0 (the default):
+        the regular one. The law switches to it while its link stays within 1 mrad of its
+        reference and its own constraint-torque estimate is at least 0.6 of the desired
+        one, and back when either fails (below 0.4: contact lost), as the slower tracker
+        would destabilize the loop of a free link (:func:`hdforce.control_law.
+        contact_update`). Config b, calibrated, sets 5 Hz: joint2's estimate 1.75 -> 0.84 %
+        of peak in process (docs/calibration.md, "A link the constraint holds").
     baseline_filter_hz : float
         Cutoff (Hz) of the zero-phase low-pass applied, when the free-space baseline τ_free(t)
         of eq. 15 is built, to the column of each joint whose estimator was told a calibrated
@@ -239,6 +248,7 @@ class EstimatorParams:
     hysteresis_filter_hz: Annotated[float, Gt(0), NUM] = 50.0
     hysteresis_tracker_hz: Annotated[float, Gt(0), NUM] = 20.0
     hysteresis_tracker_damping: Annotated[float, Gt(0), NUM] = 0.7
+    held_tracker_hz: Annotated[float, Ge(0), NUM] = 0.0
     baseline_filter_hz: Annotated[float, Ge(0), NUM] = 1.5
     baseline_friction_step: Annotated[bool, BOOL] = False
     balance_blend_hz: Annotated[float, Ge(0), NUM] = 0.0

@@ -198,6 +198,7 @@ def parse_config(data: Any, file: str = "<config>") -> Config:
     for section, key in (("velocity_observer", "link_bandwidth"),
                          ("velocity_observer", "motor_bandwidth"),
                          ("estimator", "hysteresis_tracker_hz"),
+                         ("estimator", "held_tracker_hz"),
                          ("estimator", "baseline_filter_hz")):
         bw = getattr(getattr(controller, section), key)
         if bw >= nyquist:
