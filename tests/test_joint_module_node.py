@@ -287,3 +287,54 @@ def test_rejoin_follows_the_brake_by_stamp(ros_context: Any, baseline_file: Path
     finally:
         node.destroy_node()
         bridge.node.destroy_node()
+
+
+def test_the_held_link_logs_its_contact_switches(ros_context: Any, tmp_path: Path) -> None:
+    """Config b's joint2, calibrated with a hysteresis element: held still on its reference
+    with the constraint torque the baseline asks for, the law is in contact (the held link's
+    tracker); moved 2 mrad off, it is not. The node counts and logs both switches."""
+    from conftest import make_executor, spin_until
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+
+    from hdforce.calibration import apply_calibration
+    from hdforce.nodes.joint_module import JointModuleNode
+    from hdforce.reference import TaskReference
+
+    config_b = "config/config_b.yaml"
+    cal = tmp_path / "calibration.yaml"
+    cal.write_text("hdforce_calibration: 1\nhysteresis_input: link_tracker\nnominal:\n"
+                   "  joint2: {harmonic_drive: {hysteresis: {torque: 0.8, "
+                   "stiffness: 5.0e4}}}\n")
+    cfg = apply_calibration(load_config(config_b), cal)
+    ref = TaskReference(cfg)
+    t = np.linspace(0.0, 10.0, 1001)
+    # τ_free = τ_d along the task: at zero deflection (τ̂ = 0) τ̂_c = τ_d exactly
+    tau_d = np.array([[0.0, float(ref.at(float(x)).tau_d[1])] for x in t])
+    bpath = tmp_path / "baseline.npz"
+    FreeSpaceBaseline.from_samples(t, tau_d, list(cfg.joint_names), "test").save(bpath)
+    node = JointModuleNode("joint2", config_b, baseline_file=str(bpath),
+                           node_name=f"joint2_module_{uuid.uuid4().hex[:8]}",
+                           context=ros_context,
+                           parameter_overrides=[Parameter("calibration_file",
+                                                          value=str(cal))])
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    node.trigger_activate()
+    bridge = FakeBridge(ros_context, "joint2")
+    ex = make_executor(ros_context, [node, bridge.node])
+    assert spin_until(ex, lambda: bridge.motor.get_subscription_count() > 0
+                      and bridge.node.count_publishers("/joint2/effort_command") > 0, 10.0)
+    q_held = float(ref.at(5.0).q_d[1])
+    assert abs(ref.at(3.0).tau_d[1]) > 1.0
+    start = 3_000_000_000
+    for k in range(10):                                   # held on the surface
+        bridge.send(start + k * 1_000_000, N * q_held, q_held)
+        assert spin_until(ex, lambda k=k: len(bridge.commands) > k, 5.0)
+    assert node.contact_switches == 1 and "contact switches 1 (in contact)" in node.summary()
+    for k in range(10, 20):                               # pushed 2 mrad off it
+        q = q_held + 2e-3
+        bridge.send(start + k * 1_000_000, N * q, q)
+        assert spin_until(ex, lambda k=k: len(bridge.commands) > k, 5.0)
+    assert node.contact_switches == 2 and node.summary().endswith("contact switches 2")
+    node.destroy_node()
+    bridge.node.destroy_node()

@@ -188,6 +188,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         self._hold = False
         self._release_ns = -1
         self.held_samples = 0
+        #: times the law switched its element to or from the held link's tracker (contact)
+        self.contact_switches = 0
+        self._in_contact = False
         self.cpu = CpuParts(MODULE_PARTS, enabled=bool(self.get_parameter("cpu_parts").value))
 
     # ------------------------------------------------------------------------- lifecycle
@@ -237,6 +240,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
         key_path = str(self.get_parameter("link_key_file").value)
         self._auth = LinkAuth(read_key_file(key_path)) if key_path else None
         self.law = JointModuleLaw(config, joint, gains, baseline)
+        self._in_contact = False
         self._period = config.simulation.control_period
         self._period_ns = max(1, round(self._period * NS_PER_S))
         self._tele_every = int(self.get_parameter("telemetry_decimation").value)
@@ -312,6 +316,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 f"{c.missing_partner}, wrong joint {c.wrong_joint}, unauthenticated "
                 f"{c.unauthenticated}, malformed {c.malformed}; repeated {c.repeated}; held "
                 f"{self.held_samples}"
+                + (f"; contact switches {self.contact_switches}"
+                   f"{' (in contact)' if self._in_contact else ''}"
+                   if self._has_held_tracker() else "")
                 + (f"; cpu parts (us per sample): {self.cpu.json(self.answered)}"
                    if self.cpu.enabled else ""))
 
@@ -464,6 +471,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 f"torque {self._last_torque:.6g} N·m", throttle_duration_sec=1.0)
             self._publish_command(ns, self._last_torque)
             return
+        hys = self.law.estimator.hysteresis_input
+        if hys is not None and hys.held != self._in_contact:
+            self._contact_changed(ns, hys.held)
         outer = self.cpu.switch("publish")
         try:
             self._publish_command(ns, cmd.motor_torque)
@@ -473,6 +483,23 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 self._publish_telemetry(ns, cmd)
         finally:
             self.cpu.switch(outer)
+
+    def _has_held_tracker(self) -> bool:
+        hys = self.law.estimator.hysteresis_input if self.law is not None else None
+        return hys is not None and hys.has_held_tracker
+
+    def _contact_changed(self, ns: int, in_contact: bool) -> None:
+        """Log the law's switch of its hysteresis element to or from the held link's tracker
+        (``controller.estimator.held_tracker_hz``, :func:`hdforce.control_law.contact_update`)."""
+        self._in_contact = in_contact
+        self.contact_switches += 1
+        est = self.config.controller.estimator if self.config is not None else None
+        hz = (est.held_tracker_hz if in_contact else est.hysteresis_tracker_hz) \
+            if est is not None else math.nan
+        what = "in contact" if in_contact else "out of contact"
+        self.get_logger().info(
+            f"{self.joint}: {what} at {ns / NS_PER_S:.3f} s; the hysteresis element follows "
+            f"the {hz:g} Hz link tracker", throttle_duration_sec=1.0)
 
     def _publish_command(self, ns: int, torque: float) -> None:
         tpl = self._cmd_tpl
