@@ -15,7 +15,7 @@ from hdforce_sim.physics import Physics
 
 from hdforce import loop_stability as ls
 from hdforce.baseline import FreeSpaceBaseline
-from hdforce.closed_loop import simulate
+from hdforce.closed_loop import module_sample, simulate
 from hdforce.config import Config, load_config
 from hdforce.control_law import (
     CONTACT_ENTER,
@@ -23,7 +23,6 @@ from hdforce.control_law import (
     CONTACT_MAX_ERROR,
     CONTACT_MIN_TORQUE,
     JointModuleLaw,
-    ModuleSample,
     contact_update,
     has_held_tracker,
 )
@@ -113,12 +112,7 @@ def _run(cfg: Config, baseline: FreeSpaceBaseline, constrained: bool, seconds: f
         for k in range(q.shape[0]):
             s = physics.sample()
             for i, law in enumerate(laws):
-                c = law.update(ModuleSample(
-                    stamp=s.stamp, motor_angle=float(s.motor_angle[i]),
-                    motor_velocity=float(s.motor_velocity[i]),
-                    link_angle=float(s.link_angle[i]),
-                    link_velocity=float(s.link_velocity[i])), PERIOD)
-                cmd[i] = c.motor_torque
+                cmd[i] = law.update(module_sample(s, i), PERIOD).motor_torque
             hys = laws[1].estimator.hysteresis_input
             assert hys is not None
             held.append(hys.held)

@@ -72,23 +72,24 @@ class FakeBridge:
             self.link.publish(lk)
 
 
-def _setup(ros_context: Any, baseline_file: Path) -> tuple[Any, FakeBridge, Any]:
+def _setup(ros_context: Any, baseline_file: Path, joint: str = "joint1", config: str = CONFIG,
+           **kwargs: Any) -> tuple[Any, FakeBridge, Any]:
     from conftest import make_executor, spin_until
     from rclpy.lifecycle import TransitionCallbackReturn
 
     from hdforce.nodes.joint_module import JointModuleNode
 
     # A unique node name: graph queries by name must not see another test's node.
-    node = JointModuleNode("joint1", CONFIG, baseline_file=str(baseline_file),
-                           node_name=f"joint1_module_{uuid.uuid4().hex[:8]}",
-                           context=ros_context)
+    node = JointModuleNode(joint, config, baseline_file=str(baseline_file),
+                           node_name=f"{joint}_module_{uuid.uuid4().hex[:8]}",
+                           context=ros_context, **kwargs)
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     node.trigger_activate()
-    bridge = FakeBridge(ros_context, "joint1")
+    bridge = FakeBridge(ros_context, joint)
     ex = make_executor(ros_context, [node, bridge.node])
     # wait for discovery both ways
     assert spin_until(ex, lambda: bridge.motor.get_subscription_count() > 0
-                      and bridge.node.count_publishers("/joint1/effort_command") > 0, 10.0)
+                      and bridge.node.count_publishers(f"/{joint}/effort_command") > 0, 10.0)
     return node, bridge, ex
 
 
@@ -293,12 +294,10 @@ def test_the_held_link_logs_its_contact_switches(ros_context: Any, tmp_path: Pat
     """Config b's joint2, calibrated with a hysteresis element: held still on its reference
     with the constraint torque the baseline asks for, the law is in contact (the held link's
     tracker); moved 2 mrad off, it is not. The node counts and logs both switches."""
-    from conftest import make_executor, spin_until
-    from rclpy.lifecycle import TransitionCallbackReturn
+    from conftest import spin_until
     from rclpy.parameter import Parameter
 
     from hdforce.calibration import apply_calibration
-    from hdforce.nodes.joint_module import JointModuleNode
     from hdforce.reference import TaskReference
 
     config_b = "config/config_b.yaml"
@@ -313,17 +312,8 @@ def test_the_held_link_logs_its_contact_switches(ros_context: Any, tmp_path: Pat
     tau_d = np.array([[0.0, float(ref.at(float(x)).tau_d[1])] for x in t])
     bpath = tmp_path / "baseline.npz"
     FreeSpaceBaseline.from_samples(t, tau_d, list(cfg.joint_names), "test").save(bpath)
-    node = JointModuleNode("joint2", config_b, baseline_file=str(bpath),
-                           node_name=f"joint2_module_{uuid.uuid4().hex[:8]}",
-                           context=ros_context,
-                           parameter_overrides=[Parameter("calibration_file",
-                                                          value=str(cal))])
-    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
-    node.trigger_activate()
-    bridge = FakeBridge(ros_context, "joint2")
-    ex = make_executor(ros_context, [node, bridge.node])
-    assert spin_until(ex, lambda: bridge.motor.get_subscription_count() > 0
-                      and bridge.node.count_publishers("/joint2/effort_command") > 0, 10.0)
+    node, bridge, ex = _setup(ros_context, bpath, "joint2", config_b, parameter_overrides=[
+        Parameter("calibration_file", value=str(cal))])
     q_held = float(ref.at(5.0).q_d[1])
     assert abs(ref.at(3.0).tau_d[1]) > 1.0
     start = 3_000_000_000

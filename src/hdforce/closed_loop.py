@@ -10,6 +10,7 @@ used by tests (the laws' closed-loop behaviour without ROS) and to cross-check t
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from hdforce_sim.physics import Physics
@@ -20,6 +21,14 @@ from hdforce.control_law import JointModuleLaw, ModuleSample, ModuleTelemetry
 from hdforce.controller_gains import gains_for
 from hdforce.evaluation import RunRecord
 from hdforce.gains import Gains
+
+
+def module_sample(sample: Any, i: int) -> ModuleSample:
+    """Module ``i``'s :class:`ModuleSample` of a :meth:`Physics.sample` (its two encoders)."""
+    return ModuleSample(stamp=sample.stamp, motor_angle=float(sample.motor_angle[i]),
+                        motor_velocity=float(sample.motor_velocity[i]),
+                        link_angle=float(sample.link_angle[i]),
+                        link_velocity=float(sample.link_velocity[i]))
 
 
 def simulate(config: Config, duration: float, *, constrained: bool = True,
@@ -62,11 +71,7 @@ def simulate(config: Config, duration: float, *, constrained: bool = True,
             s = physics.sample()
             gt = physics.ground_truth()
             for i, law in enumerate(laws):
-                c = law.update(ModuleSample(
-                    stamp=s.stamp, motor_angle=float(s.motor_angle[i]),
-                    motor_velocity=float(s.motor_velocity[i]),
-                    link_angle=float(s.link_angle[i]),
-                    link_velocity=float(s.link_velocity[i])), period)
+                c = law.update(module_sample(s, i), period)
                 cmd[i] = c.motor_torque
                 tele[names[i]][k] = c.telemetry.values()
                 tau_hat[k, i] = c.telemetry.tau_hat
