@@ -113,9 +113,9 @@ def _run(cfg: Config, baseline: FreeSpaceBaseline, constrained: bool, seconds: f
             s = physics.sample()
             for i, law in enumerate(laws):
                 cmd[i] = law.update(module_sample(s, i), PERIOD).motor_torque
-            hys = laws[1].estimator.hysteresis_input
-            assert hys is not None
-            held.append(hys.held)
+            in_contact = laws[1].in_contact
+            assert in_contact is not None
+            held.append(in_contact)
             q[k] = physics.ground_truth().link_angle
             physics.set_motor_torques(cmd)
             physics.step()
@@ -135,6 +135,7 @@ def test_the_law_holds_the_slow_tracker_in_contact_only() -> None:
     assert not free_law.estimator.hysteresis_input.has_held_tracker
     laws, held, _ = _run(cfg, baseline, constrained=True, seconds=3.0)
     assert laws[0].estimator.hysteresis_input is None           # joint1: no element
+    assert laws[0].in_contact is None and free_law.in_contact is None
     first = held.index(True)
     # in contact once the force has come up (the smooth start ramps it), and from then on
     assert 0.2 < first * PERIOD < 2.0 and all(held[first:])

@@ -24,7 +24,7 @@ everywhere the law reads it.
 
 With ``controller.estimator.held_tracker_hz`` > 0, the module whose link the constraint holds
 still drives its hysteresis element from a slower link tracker while it is in contact, as its
-own constraint-torque estimate says (:func:`contact_update`).
+own estimates say (:func:`contact_update`, :attr:`JointModuleLaw.in_contact`).
 
 Both realize the link torque ``u`` through the same inner transmission loop:
 ``τ_m = [u + K_T (u - τ̂) - D δ̇] / N + J_m N a``, saturated at the motor's limit.
@@ -332,6 +332,9 @@ class JointModuleLaw:
         self.estimator = TorqueEstimator(
             mod, ctrl.estimator, config.simulation.control_period,
             held_link=baseline is not None and has_held_tracker(config, joint))
+        hys = self.estimator.hysteresis_input
+        #: the element's input when it has a held link's tracker to switch to, else None
+        self._held_input = hys if hys is not None and hys.has_held_tracker else None
         #: the rotor-balance blend of the estimate (None: eq. 14 alone)
         self.balance = RotorBalanceBlend(mod, ctrl.estimator.balance_blend_hz,
                                          config.simulation.control_period) \
@@ -393,6 +396,13 @@ class JointModuleLaw:
         self.steps = 0
 
     # ------------------------------------------------------------------------------------
+
+    @property
+    def in_contact(self) -> bool | None:
+        """Whether the law drives its element from the held link's tracker (in contact,
+        :func:`contact_update`); None for a module without one (:func:`has_held_tracker`,
+        or no force control)."""
+        return None if self._held_input is None else self._held_input.held
 
     def reset(self) -> None:
         """Clear every state: controller, integrals, RBF weights, estimator."""
@@ -531,9 +541,9 @@ class JointModuleLaw:
             tau_d = self.constraint.jacobian_float(ref_q)[i] * f_d
             tau_c_hat = self.baseline.at(self.baseline_index, t) - tau_hat
             e_tau = tau_c_hat - tau_d          # eq. 46
-            hys = self.estimator.hysteresis_input
-            if hys is not None and hys.has_held_tracker:
-                hys.select_held(contact_update(hys.held, tau_c_hat, tau_d, e))
+            held = self._held_input
+            if held is not None:
+                held.select_held(contact_update(held.held, tau_c_hat, tau_d, e))
         if self.law == "project":
             a = qddot_d + v
             u = (a - f_hat - h_hat - omega_hat) / g_hat

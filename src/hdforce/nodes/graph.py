@@ -536,6 +536,10 @@ def _netns_worker(opts: RunOptions, conn: Any) -> None:
 #: Wall seconds between two checks of the children and the schedule (kills, cuts, rejoins)
 #: during a run.
 BOOKKEEPING_PERIOD = 0.01
+#: After the bridge stops, the runner keeps dispatching messages for at least this long (s) ...
+DRAIN_S = 0.5
+#: ... and, across processes, until the bridge's final status has come, at most this long (s).
+DRAIN_MAX_S = 3.0
 
 
 def _run_graph(opts: RunOptions) -> RunResult:
@@ -834,11 +838,6 @@ def _int(value: str | None) -> int:
 
 # ---------------------------------------------------------------------------------------------
 # Free-space baseline (eq. 15)
-
-#: After the bridge stops, the runner keeps dispatching messages for at least this long (s) ...
-DRAIN_S = 0.5
-#: ... and, across processes, until the bridge's final status has come, at most this long (s).
-DRAIN_MAX_S = 3.0
 
 _SIM_SOURCES = ("model.py", "passive.c", "passive.py", "physics.py")
 _LAW_SOURCES = ("control_law.py", "estimator.py", "baseline.py", "rbf.py", "rbf_centers.py",

@@ -318,7 +318,7 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 f"{self.held_samples}"
                 + (f"; contact switches {self.contact_switches}"
                    f"{' (in contact)' if self._in_contact else ''}"
-                   if self._has_held_tracker() else "")
+                   if self.law is not None and self.law.in_contact is not None else "")
                 + (f"; cpu parts (us per sample): {self.cpu.json(self.answered)}"
                    if self.cpu.enabled else ""))
 
@@ -471,9 +471,9 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 f"torque {self._last_torque:.6g} N·m", throttle_duration_sec=1.0)
             self._publish_command(ns, self._last_torque)
             return
-        hys = self.law.estimator.hysteresis_input
-        if hys is not None and hys.held != self._in_contact:
-            self._contact_changed(ns, hys.held)
+        in_contact = self.law.in_contact
+        if in_contact is not None and in_contact != self._in_contact:
+            self._contact_changed(ns, in_contact)
         outer = self.cpu.switch("publish")
         try:
             self._publish_command(ns, cmd.motor_torque)
@@ -483,10 +483,6 @@ class JointModuleNode(LifecycleNode):  # type: ignore[misc]
                 self._publish_telemetry(ns, cmd)
         finally:
             self.cpu.switch(outer)
-
-    def _has_held_tracker(self) -> bool:
-        hys = self.law.estimator.hysteresis_input if self.law is not None else None
-        return hys is not None and hys.has_held_tracker
 
     def _contact_changed(self, ns: int, in_contact: bool) -> None:
         """Log the law's switch of its hysteresis element to or from the held link's tracker
