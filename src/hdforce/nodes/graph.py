@@ -563,6 +563,7 @@ def _run_graph(opts: RunOptions) -> RunResult:
         interrupted["flag"] = True
 
     old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    encoder_topics = [t for j in names for t in (motor_encoder_topic(j), link_encoder_topic(j))]
     monitor = None
     bridge = None
     modules: list[Any] = []
@@ -714,14 +715,18 @@ def _run_graph(opts: RunOptions) -> RunResult:
                 opts.probe(monitor)
             progress.update(max(0, monitor.last_clock_ns) / NS_PER_S)
         # Drain what is still in flight: at least DRAIN_S, and across processes until the
-        # bridge's final /sim/status (the only one with its latency histogram) is in, up to
-        # DRAIN_MAX_S. Under a 1,000 msg/s flood of a joint's encoder topics the runner once
-        # stopped after 0.5 s with the status of 867 of the run's 1,001 cycles
-        # (tests/test_faults_hostile.py).
+        # bridge's final /sim/status (the only one with its latency histogram) is in and,
+        # when the run records the encoders, every encoder message it published, up to
+        # DRAIN_MAX_S. Under floods of foreign messages (tests/test_faults_hostile.py) the
+        # runner once stopped after 0.5 s with the status of 867 of the run's 1,001 cycles,
+        # and once with the last 108 samples of every encoder topic still in flight.
         t0 = time.monotonic()
         while True:
             waited = time.monotonic() - t0
-            final = bridge is not None or "latency_histogram" in monitor.status
+            final = bridge is not None or (
+                "latency_histogram" in monitor.status
+                and (opts.mode == "realtime" or not recording_figures(
+                    monitor.status, monitor.counts, encoder_topics)["encoder_messages_lost"]))
             if waited >= DRAIN_MAX_S or (waited >= DRAIN_S and final):
                 break
             executor.spin_once(timeout_sec=0.02)
@@ -753,10 +758,8 @@ def _run_graph(opts: RunOptions) -> RunResult:
             "cpu_us_per_cycle": cpu.per_cycle(config.simulation.control_period),
             "scheduling": cpu.scheduling,
             **latency_figures(status),
-            "recording": recording_figures(
-                status, monitor.counts,
-                [t for j in names for t in (motor_encoder_topic(j), link_encoder_topic(j))],
-                monitor.streams.conflicting_samples),
+            "recording": recording_figures(status, monitor.counts, encoder_topics,
+                                           monitor.streams.conflicting_samples),
             "bridge_counters": status,
         }
         for line in recording_warnings(loop["recording"]):
