@@ -64,16 +64,18 @@ def main() -> int:
             plant = cfg.plant.modules[i]
             hd = doc["nominal"][j]["harmonic_drive"]
             k = plant.harmonic_drive.K_fo
-            print(f"  {j}: K_fo {hd['K_fo']:.1f} (plant {k:g}, {100 * (hd['K_fo'] / k - 1):+.2f} "
+            rel = hd["K_fo"] / k - 1
+            print(f"  {j}: K_fo {hd['K_fo']:.1f} (plant {k:g}, {100 * rel:+.2f} "
                   f"%), told before {cfg.nominal.module(j).harmonic_drive.K_fo:g}")
-            k_fo_off = max(k_fo_off, abs(hd["K_fo"] / k - 1))
+            k_fo_off = max(k_fo_off, abs(rel))
             got = {h["order"]: h["amplitude"] for h in hd.get("kinematic_error", [])}
             for h in plant.transmission.kinematic_error:
                 a = got.get(h.order, math.nan)
+                rel = a / h.amplitude - 1
                 print(f"  {j}: kinematic error {h.order}x {a * 1e6:.1f} µrad (plant "
-                      f"{h.amplitude * 1e6:.1f}, {100 * (a / h.amplitude - 1):+.1f} %)")
+                      f"{h.amplitude * 1e6:.1f}, {100 * rel:+.1f} %)")
                 # a harmonic not identified (NaN) counts as missed
-                ke_off = max(ke_off, abs(a / h.amplitude - 1)) if math.isfinite(a) else math.inf
+                ke_off = max(ke_off, abs(rel) if math.isfinite(rel) else math.inf)
         for label, calibration in (("data sheet", None), ("calibrated", cal)):
             m = execute_run(cfg, args.duration, out / c / label.replace(" ", "_"),
                             progress=False, log=lambda s: None, calibration=calibration)
